@@ -24,6 +24,17 @@ examples:
 """
 
 
+#: Packages whose own ``commands`` module adds subcommands (``bris perception eval``,
+#: ``bris bench mpc`` ...) next to the code they run; each must import only argparse.
+COMMAND_MODULES = (
+    "bris.services.perception.commands",
+    "bris.services.dynamics.commands",
+    "bris.services.mpc.commands",
+    "bris.services.supervisor.commands",
+    "bris.services.console.commands",
+)
+
+
 def _call(target: str, **kwargs: Any) -> int:
     """Import ``module:function`` and call it; its return value is the exit code."""
     module_name, _, function_name = target.partition(":")
@@ -196,6 +207,9 @@ def build_parser() -> argparse.ArgumentParser:
         b.set_defaults(
             handler=lambda a, target=target: _call(target, as_json=a.json, seconds=a.seconds)
         )
+
+    for module_name in COMMAND_MODULES:
+        importlib.import_module(module_name).add_commands(sub, bench_sub)
 
     sim = sub.add_parser(
         "sim",
