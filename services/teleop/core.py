@@ -15,8 +15,17 @@ hat (x right, y up)       ``mpc``: TipReference(mode=velocity) in the FOB camera
                           ``baseline``: TendonCommand *request*, tendons 0..3 = up, right,
                           down, left: the pulled tendon rises ``tendon_rate_nm_s``, its
                           antagonist drops to the pretension at once; centred = hold
+forward axis (phase)      what the stick's ``advance_axis`` drives depends on the procedure
+                          phase (:data:`STICK_TARGET`): ``arm`` — the arm, as above;
+                          ``fob`` (navigation, target reached, FOB withdrawal) — FOB
+                          insertion at d(a) · g · ``fob_speed_m_s``: in ``mpc`` mode the
+                          forward (z) component of the tip reference, in ``baseline`` a
+                          LinearAxisCommand(FOB_INSERTION, velocity) request; ``et``
+                          (railroading) — ET advance at d(a) · g · ``et_speed_m_s``;
+                          ``none`` (FOB held) — nothing. Off ``arm``, the arm gets zeros
 retract button (held)     LinearAxisCommand(ET_ADVANCE, velocity, −retract_speed) each step;
-                          released → one STOP
+                          released → one STOP (a request on an axis lasts while it is sent:
+                          the driver's velocity lease)
 waypoint buttons          ArmWaypointGoal(name) on the press (edge), once per press
 mode button               toggles mpc ↔ baseline on the press (when configured)
 no state within deadline  stale: arm velocity 0 at once (limiter bypassed), tip velocity 0,
@@ -31,21 +40,38 @@ stale (then zeros go out: a vanished joystick stops the arm).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from bris.schemas.messages import TENDON_COUNT
+from bris.schemas.messages import TENDON_COUNT, Phase
 
 Vec3 = tuple[float, float, float]
 Tendons = tuple[float, float, float, float]
 SteeringMode = Literal["mpc", "baseline"]
+StickTarget = Literal["arm", "fob", "et", "none"]
 ZERO3: Vec3 = (0.0, 0.0, 0.0)
 
 #: hat direction → tendon pulled (0..3 = up, right, down, left) and its antagonist
 UP, RIGHT, DOWN, LEFT = range(4)
 ANTAGONIST = {UP: DOWN, DOWN: UP, RIGHT: LEFT, LEFT: RIGHT}
+
+#: What the stick drives in each procedure phase; an unknown phase (no supervisor yet, or its
+#: phase stream stale) drives the arm, the mapping's behaviour before any procedure starts.
+STICK_TARGET: dict[Phase, StickTarget] = {
+    Phase.IDLE: "arm",
+    Phase.APPROACH: "arm",
+    Phase.FINE_ALIGNMENT: "arm",
+    Phase.NAVIGATION: "fob",
+    Phase.TARGET_REACHED: "fob",
+    Phase.FOB_HOLD: "none",
+    Phase.RAILROADING: "et",
+    Phase.FOB_WITHDRAWAL: "fob",
+    Phase.ARM_RETRACTION: "arm",
+    Phase.COMPLETE: "arm",
+    Phase.ABORTED: "arm",
+}
 
 
 class Mapping(BaseModel):
@@ -67,6 +93,12 @@ class Mapping(BaseModel):
     tendon_rate_nm_s: float = Field(default=0.05, gt=0.0, le=1.0, description="hat, baseline")
     tendon_max_nm: float = Field(default=0.15, gt=0.0, le=1.0)
     tendon_pretension_nm: float = Field(default=0.0, ge=0.0, le=0.1)
+    advance_axis: Literal[0, 1, 2] = Field(
+        default=1, description="the stick axis that advances the FOB or the ET tube (phase)"
+    )
+    advance_sign: Literal[-1, 1] = Field(default=1, description="stick sign that advances")
+    fob_speed_m_s: float = Field(default=0.01, gt=0.0, le=0.05, description="FOB at full gain")
+    et_speed_m_s: float = Field(default=0.01, gt=0.0, le=0.05, description="ET at full gain")
     retract_button: int | None = Field(default=0, ge=0, lt=32)
     retract_speed_m_s: float = Field(default=0.005, gt=0.0, le=0.05)
     waypoint_buttons: dict[int, str] = Field(
@@ -116,6 +148,8 @@ class Output:
     waypoints: tuple[str, ...]
     stale: bool
     mode: SteeringMode
+    fob_axis: LinearRequest | None = None
+    target: StickTarget = "arm"
 
 
 def deadzone(value: float, width: float) -> float:
@@ -164,13 +198,20 @@ def slew(current: float, target: float, accel: float, decel: float, dt: float) -
     return current + math.copysign(step, target - current)
 
 
-def tip_velocity(mapping: Mapping, hat: tuple[int, int]) -> Vec3:
-    """Hat (x right+, y up+) → tip velocity in the FOB camera frame (x right, y down)."""
+def tip_velocity(mapping: Mapping, hat: tuple[int, int], forward_m_s: float = 0.0) -> Vec3:
+    """Hat (x right+, y up+) → tip velocity in the FOB camera frame (x right, y down, z
+    forward); ``forward_m_s`` is the z component (the FOB's advance)."""
     hx, hy = hat
     if hx == 0 and hy == 0:
-        return ZERO3
+        return (0.0, 0.0, forward_m_s)
     scale = mapping.tip_speed_m_s / math.hypot(hx, hy)
-    return (hx * scale, -hy * scale, 0.0)
+    return (hx * scale, -hy * scale, forward_m_s)
+
+
+def advance_speed(mapping: Mapping, axes: Vec3, throttle: float, top_m_s: float) -> float:
+    """The advance axis, deadzoned and scaled by the throttle gain, in m/s (+: forward)."""
+    a = mapping.advance_sign * deadzone(axes[mapping.advance_axis], mapping.deadzone)
+    return a * gain(throttle, mapping.throttle_floor) * top_m_s
 
 
 def hat_tendons(hat: tuple[int, int]) -> list[int]:
@@ -200,8 +241,9 @@ class TeleopCore:
     _last_recv_ns: int | None = None
     _last_step_ns: int | None = None
     _buttons: tuple[bool, ...] = ()
-    _retracting: bool = False
     _waypoint_hold: bool = False
+    _axis_moving: dict[str, bool] = field(default_factory=dict)
+    phase: Phase | None = None
 
     def __post_init__(self) -> None:
         self.mode = self.mapping.steering
@@ -211,6 +253,14 @@ class TeleopCore:
     # ------------------------------------------------------------------ inputs
     def on_joystick(self, state: Input, recv_ns: int) -> None:
         self._last, self._last_recv_ns = state, recv_ns
+
+    def on_phase(self, phase: Phase | None) -> None:
+        """The procedure phase (None: unknown) decides what the stick drives."""
+        self.phase = phase
+
+    @property
+    def target(self) -> StickTarget:
+        return "arm" if self.phase is None else STICK_TARGET[self.phase]
 
     def set_mode(self, mode: SteeringMode, tendon_torque_nm: Tendons | None = None) -> None:
         """Switch the hat's target. Entering baseline starts from ``tendon_torque_nm`` (the
@@ -243,8 +293,9 @@ class TeleopCore:
         if mp.mode_button is not None and mp.mode_button in pressed:
             self.set_mode("baseline" if self.mode == "mpc" else "mpc", tendon_seed)
 
-        # arm velocity: deadzone, throttle gain, acceleration limits
-        target = arm_target(mp, state.axes, state.throttle)
+        stick = self.target
+        # arm velocity: deadzone, throttle gain, acceleration limits (zero off the arm)
+        target = arm_target(mp, state.axes, state.throttle) if stick == "arm" else ZERO3
         v = tuple(
             slew(c, t, mp.max_accel_m_s2, mp.max_decel_m_s2, dt)
             for c, t in zip(self.velocity, target, strict=True)
@@ -260,33 +311,42 @@ class TeleopCore:
             self._waypoint_hold = False
         arm = None if self._waypoint_hold else self.velocity
 
-        # hat → steering
+        # hat → steering; the advance axis → the FOB (as the tip's forward motion in mpc)
+        fob_m_s = advance_speed(mp, state.axes, state.throttle, mp.fob_speed_m_s)
+        fob_m_s = fob_m_s if stick == "fob" else 0.0
         tip: Vec3 | None = None
         tendons: Tendons | None = None
         if self.mode == "mpc":
-            tip = tip_velocity(mp, state.hat)
+            tip = tip_velocity(mp, state.hat, fob_m_s)
         else:
             tendons = self._steer_tendons(state.hat, dt)
+        fob = self._lease("fob", fob_m_s if self.mode == "baseline" else 0.0)
 
-        # ET retraction while held
-        et: LinearRequest | None = None
+        # the ET tube: advanced by the stick while railroading, retracted while held
         held = mp.retract_button is not None and _button(state.buttons, mp.retract_button)
-        if held:
-            et = LinearRequest(-mp.retract_speed_m_s)
-        elif self._retracting:
-            et = LinearRequest(None)
-        self._retracting = held
-        return Output(arm, tip, tendons, et, waypoints, False, self.mode)
+        et_m_s = advance_speed(mp, state.axes, state.throttle, mp.et_speed_m_s)
+        et_m_s = -mp.retract_speed_m_s if held else (et_m_s if stick == "et" else 0.0)
+        et = self._lease("et", et_m_s)
+        return Output(arm, tip, tendons, et, waypoints, False, self.mode, fob, stick)
+
+    def _lease(self, axis: str, velocity_m_s: float) -> LinearRequest | None:
+        """A velocity request every step while the axis should move, one STOP when it stops."""
+        moving = velocity_m_s != 0.0
+        was_moving = self._axis_moving.get(axis, False)
+        self._axis_moving[axis] = moving
+        if moving:
+            return LinearRequest(velocity_m_s)
+        return LinearRequest(None) if was_moving else None
 
     def _stale_output(self) -> Output:
         self.velocity = ZERO3
         self._waypoint_hold = False
         self._buttons = ()  # a press held across the gap is a new press after it
-        et = LinearRequest(None) if self._retracting else None
-        self._retracting = False
+        et = self._lease("et", 0.0)
+        fob = self._lease("fob", 0.0)
         tip = ZERO3 if self.mode == "mpc" else None
         tendons = self.tendons if self.mode == "baseline" else None
-        return Output(ZERO3, tip, tendons, et, (), True, self.mode)
+        return Output(ZERO3, tip, tendons, et, (), True, self.mode, fob, self.target)
 
     def _edges(self, buttons: tuple[bool, ...]) -> set[int]:
         return {i for i, b in enumerate(buttons) if b and not _button(self._buttons, i)}

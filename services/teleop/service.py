@@ -7,13 +7,15 @@ goes through :class:`~bris.services.teleop.core.TeleopCore` and the result is pu
   waypoint move it asked for runs (see the core);
 - ``cmd/tip/reference`` (TipReference, mode=velocity, frame ``fob_camera``) every step in
   ``mpc`` steering mode; ``cmd/tendon/request`` (TendonCommand) every step in ``baseline``;
-- ``cmd/linear/request`` (ET_ADVANCE velocity) every step while retraction is held (the
-  driver's velocity lease needs it), one STOP on release;
+- ``cmd/linear/request`` (ET_ADVANCE or FOB_INSERTION velocity) every step while an axis
+  should move (retraction held, or the stick advancing it in the phase that gives it the
+  stick; the driver's velocity lease needs it), one STOP when it stops;
 - ``cmd/arm/waypoint/request`` (ArmWaypointGoal) once per button press.
 
 The supervisor approves, clamps or refuses each. No state within ``mapping.stale_after_s``
 → zero velocity requests (see the core). Entering baseline mode starts the tendon goals
-from the newest ``state/tendon`` torques when there is one.
+from the newest ``state/tendon`` torques when there is one. The newest ``safety/phase``
+(fresh within ``phase_stale_after_s``) decides what the stick drives (see the core).
 """
 
 from __future__ import annotations
@@ -35,12 +37,17 @@ NAME = "teleop"
 class TeleopConfig(LoopConfig):
     loop_hz: float = Field(default=50.0, ge=10.0, le=500.0, description="requests per second")
     mapping: Mapping = Field(default_factory=Mapping)
+    phase_stale_after_s: float = Field(
+        default=1.0, gt=0.0, le=10.0, description="older phase → unknown (the stick drives the arm)"
+    )
 
 
 class TeleopNode:
     def __init__(self, config: TeleopConfig, runtime: Runtime) -> None:
         bus = runtime.bus
         self._core = TeleopCore(config.mapping)
+        self._phase_stale_ns = round(config.phase_stale_after_s * 1e9)
+        self._phase = bus.latest(Topics.PHASE)
         self._joystick = bus.latest(Topics.JOYSTICK)
         self._tendon_state = bus.latest(Topics.TENDON_STATE)
         self._arm = bus.publisher(Topics.ARM_VELOCITY_REQUEST)
@@ -57,6 +64,10 @@ class TeleopNode:
             self._core.on_joystick(
                 Input(state.axes, state.throttle, state.hat, state.buttons), now_mono_ns - age
             )
+        phase = self._phase.get()
+        phase_age = self._phase.age_ns(now_mono_ns)
+        fresh = phase is not None and phase_age is not None and phase_age <= self._phase_stale_ns
+        self._core.on_phase(phase.phase if fresh and phase is not None else None)
         out = self._core.step(now_mono_ns, self._tendon_seed())
         self._publish(out)
         if out.stale != self._was_stale:
@@ -86,14 +97,17 @@ class TeleopNode:
             )
         if out.tendon_torque_nm is not None:
             self._tendon.send(torque_nm=list(out.tendon_torque_nm))
-        if out.et_axis is not None:
-            if out.et_axis.velocity_m_s is None:
-                self._linear.send(axis=m.AxisId.ET_ADVANCE, mode=m.AxisMode.STOP)
+        for axis, request in (
+            (m.AxisId.ET_ADVANCE, out.et_axis),
+            (m.AxisId.FOB_INSERTION, out.fob_axis),
+        ):
+            if request is None:
+                continue
+            if request.velocity_m_s is None:
+                self._linear.send(axis=axis, mode=m.AxisMode.STOP)
             else:
                 self._linear.send(
-                    axis=m.AxisId.ET_ADVANCE,
-                    mode=m.AxisMode.VELOCITY,
-                    velocity_m_s=out.et_axis.velocity_m_s,
+                    axis=axis, mode=m.AxisMode.VELOCITY, velocity_m_s=request.velocity_m_s
                 )
         for name in out.waypoints:
             log.info("waypoint %s requested", name)
@@ -105,7 +119,7 @@ class TeleopNode:
 
 DEFINITION = ServiceDefinition(
     name=NAME,
-    summary="joystick state → arm velocity, FOB steering, ET retraction and waypoint requests",
+    summary="joystick state → arm velocity, FOB steering and advance, ET axis, waypoint requests",
     config_type=TeleopConfig,
     build=TeleopNode,
 )

@@ -8,8 +8,11 @@ from typing import Any
 
 import pytest
 
+from bris.schemas.messages import Phase
 from bris.services.teleop.core import (
+    STICK_TARGET,
     Input,
+    LinearRequest,
     Mapping,
     Output,
     TeleopCore,
@@ -277,6 +280,79 @@ def test_retract_button_held_then_released() -> None:
     released = drive.hold(joy(), 3)
     assert released[0].et_axis is not None and released[0].et_axis.velocity_m_s is None  # STOP
     assert released[1].et_axis is None and released[2].et_axis is None
+
+
+# --- the phase decides what the stick's advance axis drives ----------------------------------
+
+FWD = (0.0, 1.0, 0.0)  # full forward on the default advance axis (y)
+PHASE_TABLE = [
+    # (phase, steering mode, expected: arm vy, tip z, FOB axis velocity, ET axis velocity)
+    (None, "mpc", 0.05, 0.0, None, None),
+    (Phase.APPROACH, "mpc", 0.05, 0.0, None, None),
+    (Phase.FINE_ALIGNMENT, "baseline", 0.05, None, None, None),
+    (Phase.NAVIGATION, "mpc", 0.0, 0.01, None, None),
+    (Phase.NAVIGATION, "baseline", 0.0, None, 0.01, None),
+    (Phase.TARGET_REACHED, "baseline", 0.0, None, 0.01, None),
+    (Phase.FOB_HOLD, "mpc", 0.0, 0.0, None, None),
+    (Phase.FOB_HOLD, "baseline", 0.0, None, None, None),
+    (Phase.RAILROADING, "mpc", 0.0, 0.0, None, 0.01),
+    (Phase.FOB_WITHDRAWAL, "baseline", 0.0, None, 0.01, None),
+    (Phase.ARM_RETRACTION, "mpc", 0.05, 0.0, None, None),
+]
+
+
+@pytest.mark.parametrize("row", PHASE_TABLE)
+def test_the_phase_decides_what_the_stick_drives(
+    row: tuple[Phase | None, str, float, float | None, float | None, float | None],
+) -> None:
+    phase, mode, arm_vy, tip_z, fob, et = row
+    drive = Driver(steering=mode, **FAST)
+    drive.core.on_phase(phase)
+    out = drive.hold(joy(FWD), 2)[-1]  # the first step has no dt for the rate limiter
+    assert out.arm_velocity_m_s is not None and close(out.arm_velocity_m_s, (0.0, arm_vy, 0.0))
+    if tip_z is None:
+        assert out.tip_velocity_m_s is None
+    else:
+        assert out.tip_velocity_m_s is not None and math.isclose(out.tip_velocity_m_s[2], tip_z)
+    assert (out.fob_axis.velocity_m_s if out.fob_axis else None) == fob
+    assert (out.et_axis.velocity_m_s if out.et_axis else None) == et
+
+
+def test_every_phase_has_a_stick_target() -> None:
+    assert set(STICK_TARGET) == set(Phase)
+
+
+def test_advance_scales_with_throttle_sign_and_deadzone() -> None:
+    drive = Driver(steering="baseline", advance_sign=-1, fob_speed_m_s=0.02, deadzone=0.1)
+    drive.core.on_phase(Phase.NAVIGATION)
+    out = drive.step(joy((0.0, -1.0, 0.0), throttle=0.5))
+    assert out.fob_axis is not None and out.fob_axis.velocity_m_s == pytest.approx(0.01)
+    assert drive.step(joy((0.0, -0.05, 0.0))).fob_axis == LinearRequest(None)  # STOP, once
+    assert drive.step(joy((0.0, -0.05, 0.0))).fob_axis is None
+
+
+def test_leaving_the_fob_phase_stops_the_fob_axis_once() -> None:
+    drive = Driver(steering="baseline")
+    drive.core.on_phase(Phase.NAVIGATION)
+    assert drive.step(joy(FWD)).fob_axis == LinearRequest(0.01)
+    drive.core.on_phase(Phase.FOB_HOLD)
+    assert drive.step(joy(FWD)).fob_axis == LinearRequest(None)
+    assert drive.step(joy(FWD)).fob_axis is None
+
+
+def test_stale_input_stops_a_moving_axis() -> None:
+    drive = Driver(steering="baseline")
+    drive.core.on_phase(Phase.RAILROADING)
+    assert drive.step(joy(FWD)).et_axis == LinearRequest(0.01)
+    drive.now += 10**9  # a second without input
+    out = drive.step()
+    assert out.stale and out.et_axis == LinearRequest(None) and out.target == "et"
+
+
+def test_retraction_overrides_the_stick_while_railroading() -> None:
+    drive = Driver(retract_button=0, retract_speed_m_s=0.004)
+    drive.core.on_phase(Phase.RAILROADING)
+    assert drive.step(joy(FWD, pressed=(0,))).et_axis == LinearRequest(-0.004)
 
 
 def test_waypoint_buttons_are_edge_triggered() -> None:
