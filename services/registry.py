@@ -14,6 +14,7 @@ SERVICES: dict[str, str] = {
     "linear-driver": "bris.services.linear_driver.service",
     "recorder": "bris.services.recorder.service",
     "sim": "bris.services.sim.service",
+    "sim-operator": "bris.services.sim_operator.service",
     "synthetic": "bris.services.synthetic.service",
     "teleop": "bris.services.teleop.service",
     "tendon-driver": "bris.services.tendon_driver.service",

@@ -1,0 +1,272 @@
+"""A simulated Operator A, pure: what they perceive in → the joystick and phase requests out.
+
+It stands in for the clinician in trials and the demo. It sees what the console shows
+(:class:`Percept`): the procedure phase and its allowed next steps, and — with visual
+guidance — perception's cue, zone, tip-to-carina distance and the lumen vector; without
+guidance only what a person makes of the raw endoscope image (the trial harness supplies
+that estimate, noisier: :class:`OperatorProfile` says how much). It acts through the
+joystick, with the teleop mapping's assignments (``bris.services.teleop.core``): the hat
+steers, the advance axis (y) advances what the phase gives the stick, buttons go to
+waypoints. Human-like:
+
+- **reaction time**: it acts on the newest percept at least ``reaction_time_s`` old
+  (plus a seeded jitter per decision);
+- **noise**: stick noise and a tremor on every axis; the hat is a 3×3 switch, so steering is
+  bang-bang with a deadband on the lumen vector, and a seeded chance of a late release;
+- **corrections**: a Withdraw cue (or its own estimate inside 1 cm of the carina) pulls the
+  FOB back until the cue clears — each start counts as a corrective withdrawal;
+- it asks for the next phase only when the phase's goal is met and the supervisor lists it
+  in ``allowed_next``.
+
+No clock, no bus: :meth:`SimulatedOperator.step` takes the time and a percept, returns a
+:class:`Action`. The randomness is a numpy Generator seeded at construction.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from bris.schemas.messages import Cue, Phase, Zone
+
+Axes = tuple[float, float, float]
+Hat = tuple[int, int]
+
+
+class OperatorProfile(BaseModel):
+    """How the simulated operator behaves (config ``operator.*``)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    reaction_time_s: float = Field(default=0.25, ge=0.0, le=2.0)
+    reaction_jitter_s: float = Field(default=0.05, ge=0.0, le=1.0, description="SD per decision")
+    stick_noise: float = Field(default=0.03, ge=0.0, le=0.5, description="SD, normalised stick")
+    tremor_amplitude: float = Field(default=0.02, ge=0.0, le=0.5)
+    tremor_hz: float = Field(default=8.0, gt=0.0, le=30.0)
+    steer_deadband_px: float = Field(default=10.0, ge=0.0, description="|v| ignored below")
+    late_release_p: float = Field(default=0.1, ge=0.0, le=1.0, description="hat held a step late")
+    advance_stick: float = Field(default=0.8, gt=0.0, le=1.0, description="far from target")
+    approach_stick: float = Field(default=0.3, gt=0.0, le=1.0, description="near the target")
+    slow_down_m: float = Field(default=0.03, gt=0.0, description="beyond the target: slow down")
+    withdraw_stick: float = Field(default=0.4, gt=0.0, le=1.0)
+    throttle: float = Field(default=0.8, ge=0.0, le=1.0)
+    target_distance_m: float = Field(default=0.02, gt=0.0, description="FOB tip above carina")
+    target_tolerance_m: float = Field(default=0.004, gt=0.0)
+    zone3_distance_m: float = Field(default=0.01, gt=0.0, description="withdraw inside this")
+    settle_s: float = Field(default=0.5, ge=0.0, description="on target this long → reached")
+    fine_alignment_s: float = Field(default=2.0, ge=0.0)
+    fine_alignment_stick: float = Field(default=0.15, ge=0.0, le=1.0)
+    withdrawn_m: float = Field(default=0.005, ge=0.0, description="FOB out: insertion below")
+    press_s: float = Field(default=0.2, gt=0.0, le=2.0, description="a button is held this long")
+    face_button: int = Field(default=2, ge=0, lt=32)
+    home_button: int = Field(default=1, ge=0, lt=32)
+    buttons: int = Field(default=12, ge=1, le=32, description="the stick's button count")
+
+
+@dataclass(frozen=True)
+class Percept:
+    """What the operator sees at one instant (the console, the mouthpiece view, the rig)."""
+
+    phase: Phase | None
+    allowed_next: tuple[Phase, ...] = ()
+    cue: Cue | None = None  # None: no guidance shown (or no assessment)
+    zone: Zone | None = None
+    carina_distance_m: float | None = None
+    misalignment_px: tuple[float, float] | None = None  # x right, y down
+    arm_moving: bool = False
+    arm_waypoint: str | None = None
+    fob_insertion_m: float = 0.0
+    et_tip_visible: bool = False
+
+
+@dataclass(frozen=True)
+class Action:
+    axes: Axes
+    throttle: float
+    hat: Hat
+    buttons: tuple[bool, ...]
+    phase_request: Phase | None = None
+    #: True on the step a corrective withdrawal starts.
+    withdrawal_started: bool = False
+
+
+#: The phase each phase leads to when its goal is met (the operator's plan).
+NEXT: dict[Phase, Phase] = {
+    Phase.IDLE: Phase.APPROACH,
+    Phase.APPROACH: Phase.FINE_ALIGNMENT,
+    Phase.FINE_ALIGNMENT: Phase.NAVIGATION,
+    Phase.NAVIGATION: Phase.TARGET_REACHED,
+    Phase.TARGET_REACHED: Phase.FOB_HOLD,
+    Phase.FOB_HOLD: Phase.RAILROADING,
+    Phase.RAILROADING: Phase.FOB_WITHDRAWAL,
+    Phase.FOB_WITHDRAWAL: Phase.ARM_RETRACTION,
+    Phase.ARM_RETRACTION: Phase.COMPLETE,
+}
+
+
+def hat_from_misalignment(v_px: tuple[float, float], deadband_px: float) -> Hat:
+    """Steer toward the lumen: image x right → hat right; image y down → hat down."""
+    vx, vy = v_px
+    if math.hypot(vx, vy) <= deadband_px:
+        return (0, 0)
+    # Each hat axis only when its component is a fair share of the vector (a 3×3 switch).
+    share = 0.4 * math.hypot(vx, vy)
+    hx = 0 if abs(vx) < share else int(math.copysign(1, vx))
+    hy = 0 if abs(vy) < share else -int(math.copysign(1, vy))
+    return (hx, hy)
+
+
+@dataclass
+class SimulatedOperator:
+    profile: OperatorProfile
+    seed: int = 0
+    corrective_withdrawals: int = 0
+    _rng: np.random.Generator = field(init=False)
+    _seen: deque[tuple[float, Percept]] = field(default_factory=deque)
+    _phase_since_s: float | None = None
+    _phase: Phase | None = None
+    _on_target_since_s: float | None = None
+    _withdrawing: bool = False
+    _pressed: int | None = None
+    _press_until_s: float = -1.0
+    _requested: Phase | None = None
+    _hat: Hat = (0, 0)
+    _delay_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        self._rng = np.random.default_rng(self.seed)
+        self._delay_s = self._draw_delay()
+
+    def _draw_delay(self) -> float:
+        p = self.profile
+        return max(0.0, p.reaction_time_s + p.reaction_jitter_s * float(self._rng.normal()))
+
+    def _delayed(self, now_s: float, percept: Percept) -> Percept | None:
+        """The newest percept at least the reaction time old (None before the first)."""
+        self._seen.append((now_s, percept))
+        cutoff = now_s - self._delay_s
+        while len(self._seen) >= 2 and self._seen[1][0] <= cutoff:
+            self._seen.popleft()
+        return self._seen[0][1] if self._seen[0][0] <= cutoff else None
+
+    def step(self, now_s: float, percept: Percept) -> Action:
+        seen = self._delayed(now_s, percept)
+        if seen is None or seen.phase is None:
+            return self._act(now_s, (0.0, 0.0, 0.0), (0, 0), self._held(now_s))
+        if seen.phase != self._phase:
+            self._phase, self._phase_since_s = seen.phase, now_s
+            self._on_target_since_s, self._pressed, self._requested = None, None, None
+            self._withdrawing = False
+            self._delay_s = self._draw_delay()
+        in_phase_s = now_s - (self._phase_since_s or now_s)
+        phase = seen.phase
+        forward = 0.0
+        hat: Hat = (0, 0)
+        done = False
+        started_withdrawal = False
+        p = self.profile
+        if phase is Phase.IDLE:
+            done = True
+        elif phase in (Phase.APPROACH, Phase.ARM_RETRACTION):
+            button = p.face_button if phase is Phase.APPROACH else p.home_button
+            if self._pressed is None:
+                self._pressed, self._press_until_s = button, now_s + p.press_s
+            # arrived: the move it asked for has ended (give the arm a moment to start)
+            done = in_phase_s > 1.0 and not seen.arm_moving
+        elif phase is Phase.FINE_ALIGNMENT:
+            forward = p.fine_alignment_stick * math.sin(2 * math.pi * 0.5 * in_phase_s)
+            done = in_phase_s >= p.fine_alignment_s
+        elif phase in (Phase.NAVIGATION, Phase.TARGET_REACHED):
+            forward, hat, done, started_withdrawal = self._navigate(now_s, seen)
+            done = done or phase is Phase.TARGET_REACHED
+        elif phase is Phase.FOB_HOLD:
+            done = True
+        elif phase is Phase.RAILROADING:
+            forward = 0.0 if seen.et_tip_visible else p.advance_stick
+            done = seen.et_tip_visible
+        elif phase is Phase.FOB_WITHDRAWAL:
+            done = seen.fob_insertion_m <= p.withdrawn_m
+            forward = 0.0 if done else -p.advance_stick
+        request = None
+        nxt = NEXT.get(phase)
+        if done and nxt is not None and nxt in seen.allowed_next and self._requested != nxt:
+            request, self._requested = nxt, nxt
+        action = self._act(now_s, (0.0, forward, 0.0), hat, self._held(now_s), request)
+        if started_withdrawal:
+            self.corrective_withdrawals += 1
+            action = Action(**{**action.__dict__, "withdrawal_started": True})
+        return action
+
+    def _held(self, now_s: float) -> int | None:
+        return self._pressed if now_s < self._press_until_s else None
+
+    def _navigate(self, now_s: float, seen: Percept) -> tuple[float, Hat, bool, bool]:
+        p = self.profile
+        distance = seen.carina_distance_m
+        too_close = seen.cue is Cue.WITHDRAW or (
+            distance is not None and distance < p.zone3_distance_m
+        )
+        started = too_close and not self._withdrawing
+        # Once pulling back, keep going until back at the target's far edge (hysteresis).
+        cleared = (
+            distance >= p.target_distance_m
+            if distance is not None
+            else seen.cue is not Cue.WITHDRAW
+        )
+        if self._withdrawing and cleared and not too_close:
+            self._withdrawing = False
+        self._withdrawing = self._withdrawing or too_close
+        hat = (0, 0)
+        if seen.misalignment_px is not None:
+            hat = hat_from_misalignment(seen.misalignment_px, p.steer_deadband_px)
+        if hat == (0, 0) and self._hat != (0, 0) and self._rng.random() < p.late_release_p:
+            hat = self._hat  # released a moment late
+        self._hat = hat
+        if self._withdrawing:
+            self._on_target_since_s = None
+            return -p.withdraw_stick, hat, False, started
+        if distance is None:
+            # Nothing to judge by: creep forward only while guidance says Advance.
+            forward = p.approach_stick if seen.cue is Cue.ADVANCE else 0.0
+            return forward, hat, False, False
+        error = distance - p.target_distance_m
+        on_target = abs(error) <= p.target_tolerance_m and seen.cue is not Cue.ADVANCE
+        if on_target:
+            if self._on_target_since_s is None:
+                self._on_target_since_s = now_s
+            reached = now_s - self._on_target_since_s >= p.settle_s
+            return 0.0, hat, reached, False
+        self._on_target_since_s = None
+        if error < 0:  # short of the carina's 2 cm mark: ease back
+            return -p.approach_stick, hat, False, False
+        forward = p.advance_stick if error > p.slow_down_m else p.approach_stick
+        if seen.cue is Cue.MAINTAIN and error <= p.target_tolerance_m * 2:
+            forward = 0.0
+        return forward, hat, False, False
+
+    def _act(
+        self,
+        now_s: float,
+        axes: Axes,
+        hat: Hat,
+        press: int | None = None,
+        request: Phase | None = None,
+    ) -> Action:
+        p = self.profile
+        tremor = p.tremor_amplitude * math.sin(2 * math.pi * p.tremor_hz * now_s)
+        noise = self._rng.normal(0.0, p.stick_noise, size=3) if p.stick_noise > 0 else (0, 0, 0)
+        noisy = tuple(
+            max(-1.0, min(1.0, a + float(n) + tremor)) for a, n in zip(axes, noise, strict=True)
+        )
+        buttons = tuple(i == press for i in range(p.buttons))
+        return Action(
+            axes=(noisy[0], noisy[1], noisy[2]),
+            throttle=p.throttle,
+            hat=hat,
+            buttons=buttons,
+            phase_request=request,
+        )

@@ -1,0 +1,145 @@
+"""The ``sim-operator`` service: a simulated Operator A at the stick, for the demo and trials.
+
+It takes the joystick's place on ``sense/joystick`` (so teleop and everything after it run
+unchanged) and confirms phases on ``safety/phase/request``. Each step (100 Hz, the
+joystick's rate) it builds a :class:`~.core.Percept` from what a person at the rig sees —
+the phase, and the console: perception's assessment while it is fresh
+(``assessment_stale_s``; stale → shown as stale, so no cue and no distance), the arm, the
+axes — and steps :class:`~.core.SimulatedOperator`.
+
+``guidance = false`` is the paper's ablation: no cue, no zone, no distance, no arrow. The
+operator then steers for the dark hole in the raw FOB frame (:mod:`.vision`) and judges the
+distance to the carina by eye: the simulator's true distance (``sim/truth``, read here only
+to model a person's judgement) plus a per-run bias and per-frame noise.
+
+The ET tip "shows in the FOB view" when the ET axis has come ``et_visible_gap_m`` further
+than the FOB axis: with both carriages at zero the ET tip rides that far behind the FOB tip.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+from pydantic import Field
+
+from bris.schemas import messages as m
+from bris.schemas.topics import Topics
+from bris.services.sim_operator.core import OperatorProfile, Percept, SimulatedOperator
+from bris.services.sim_operator.vision import dark_lumen_offset, decode_gray
+from bris.shared.service import LoopConfig, Runtime, ServiceDefinition
+
+log = logging.getLogger(__name__)
+
+NAME = "sim-operator"
+
+
+class SimOperatorConfig(LoopConfig):
+    loop_hz: float = Field(default=100.0, ge=10.0, le=1000.0, description="stick states/s")
+    seed: int = Field(default=0, ge=0)
+    operator: OperatorProfile = Field(default_factory=OperatorProfile)
+    guidance: bool = Field(default=True, description="False: the ablation without guidance")
+    assessment_stale_s: float = Field(default=0.5, gt=0.0, le=5.0)
+    phase_stale_s: float = Field(default=1.0, gt=0.0, le=10.0)
+    et_visible_gap_m: float = Field(default=0.02, ge=0.0, le=0.1)
+    unguided_bias_sd_m: float = Field(default=0.006, ge=0.0, description="by-eye, per run")
+    unguided_noise_sd_m: float = Field(default=0.004, ge=0.0, description="by-eye, per frame")
+    name: str = Field(default="operator-a", min_length=1, max_length=64)
+
+
+class SimOperatorNode:
+    def __init__(self, config: SimOperatorConfig, runtime: Runtime) -> None:
+        self.config = config
+        bus = runtime.bus
+        self._clock = runtime.clock
+        self._core = SimulatedOperator(config.operator, seed=config.seed)
+        self._rng = np.random.default_rng(config.seed + 1)
+        self._bias_m = float(self._rng.normal(0.0, config.unguided_bias_sd_m))
+        self._phase = bus.latest(Topics.PHASE)
+        self._assessment = bus.latest(Topics.ASSESSMENT)
+        self._arm = bus.latest(Topics.ARM_STATE)
+        self._axes = bus.latest(Topics.LINEAR_STATE)
+        self._frames = bus.latest(Topics.CAMERA_FOB) if not config.guidance else None
+        self._truth = bus.latest(Topics.SIM_TRUTH) if not config.guidance else None
+        self._joystick = bus.publisher(Topics.JOYSTICK)
+        self._requests = bus.publisher(Topics.PHASE_REQUEST)
+        self._start_ns: int | None = None
+        self._seen_lumen: tuple[float, float] | None = None
+        self._seen_distance_m: float | None = None
+
+    def _fresh(self, age_ns: int | None, limit_s: float) -> bool:
+        return age_ns is not None and age_ns <= limit_s * 1e9
+
+    def percept(self, now_mono_ns: int) -> Percept:
+        c = self.config
+        phase = self._phase.get()
+        if phase is None or not self._fresh(self._phase.age_ns(now_mono_ns), c.phase_stale_s):
+            return Percept(phase=None)
+        arm = self._arm.get()
+        axes = self._axes.get()
+        fields: dict[str, object] = {
+            "phase": phase.phase,
+            "allowed_next": phase.allowed_next,
+            "arm_moving": arm is not None and arm.mode is m.ArmMode.WAYPOINT,
+            "arm_waypoint": arm.waypoint if arm is not None else None,
+        }
+        if axes is not None:
+            fob, et = axes.fob_insertion.position_m, axes.et_advance.position_m
+            fields["fob_insertion_m"] = fob
+            fields["et_tip_visible"] = et - fob >= c.et_visible_gap_m
+        if c.guidance:
+            a = self._assessment.get()
+            if a is not None and self._fresh(
+                self._assessment.age_ns(now_mono_ns), c.assessment_stale_s
+            ):
+                fields.update(
+                    cue=a.cue,
+                    zone=a.zone,
+                    carina_distance_m=a.carina_distance_m,
+                    misalignment_px=a.misalignment_px,
+                )
+        else:
+            fields.update(self._by_eye())
+        return Percept(**fields)  # type: ignore[arg-type]
+
+    def _by_eye(self) -> dict[str, object]:
+        """The unguided operator's own reading of the raw view (see the module docstring)."""
+        assert self._frames is not None and self._truth is not None
+        frame = self._frames.take()
+        if frame is not None:
+            gray = decode_gray(frame.data)
+            self._seen_lumen = None if gray is None else dark_lumen_offset(gray)
+            truth = self._truth.get()
+            if truth is not None:
+                noise = float(self._rng.normal(0.0, self.config.unguided_noise_sd_m))
+                self._seen_distance_m = max(0.0, truth.tip_carina_distance_m + self._bias_m + noise)
+        return {"misalignment_px": self._seen_lumen, "carina_distance_m": self._seen_distance_m}
+
+    def step(self, now_mono_ns: int) -> None:
+        if self._start_ns is None:
+            self._start_ns = now_mono_ns
+        now_s = (now_mono_ns - self._start_ns) / 1e9
+        action = self._core.step(now_s, self.percept(now_mono_ns))
+        self._joystick.send(
+            axes=list(action.axes),
+            throttle=action.throttle,
+            hat=list(action.hat),
+            buttons=list(action.buttons),
+            device=NAME,
+        )
+        if action.phase_request is not None:
+            log.info("asking for phase %s", action.phase_request.value)
+            self._requests.send(target=action.phase_request, operator=self.config.name)
+        if action.withdrawal_started:
+            log.info("corrective withdrawal (%d so far)", self._core.corrective_withdrawals)
+
+    def close(self) -> None:
+        pass
+
+
+DEFINITION = ServiceDefinition(
+    name=NAME,
+    summary="a simulated Operator A: follows the cue and lumen vector through the joystick",
+    config_type=SimOperatorConfig,
+    build=SimOperatorNode,
+)

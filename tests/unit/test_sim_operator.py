@@ -1,0 +1,143 @@
+"""The simulated operator's behaviour, phase by phase, on the pure core."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import Any
+
+import pytest
+
+from bris.schemas.messages import Cue, Phase, Zone
+from bris.services.sim_operator.core import (
+    NEXT,
+    Action,
+    OperatorProfile,
+    Percept,
+    SimulatedOperator,
+    hat_from_misalignment,
+)
+
+DT = 0.01  # the joystick's 100 Hz
+QUIET = {"stick_noise": 0.0, "tremor_amplitude": 0.0, "reaction_jitter_s": 0.0}
+
+
+class Run:
+    def __init__(self, seed: int = 0, **profile: Any) -> None:
+        self.op = SimulatedOperator(OperatorProfile(**{**QUIET, **profile}), seed=seed)
+        self.t = 0.0
+
+    def hold(self, percept: Percept, seconds: float) -> list[Action]:
+        out = []
+        for _ in range(round(seconds / DT)):
+            self.t += DT
+            out.append(self.op.step(self.t, percept))
+        return out
+
+
+def allowing(phase: Phase, **fields: Any) -> Percept:
+    nxt = NEXT.get(phase)
+    return Percept(phase=phase, allowed_next=(nxt,) if nxt else (), **fields)
+
+
+def requests(actions: list[Action]) -> list[Phase]:
+    return [a.phase_request for a in actions if a.phase_request is not None]
+
+
+@pytest.mark.parametrize(
+    ("v_px", "hat"),
+    [
+        ((0.0, 0.0), (0, 0)),
+        ((5.0, 5.0), (0, 0)),  # inside the deadband
+        ((40.0, 0.0), (1, 0)),  # lumen to the right → hat right
+        ((-40.0, 0.0), (-1, 0)),
+        ((0.0, -40.0), (0, 1)),  # lumen above the centre (image y down) → hat up
+        ((0.0, 40.0), (0, -1)),
+        ((30.0, -30.0), (1, 1)),  # a diagonal
+        ((40.0, 5.0), (1, 0)),  # a small component does not move its hat axis
+    ],
+)
+def test_hat_points_the_tip_at_the_lumen(v_px: tuple[float, float], hat: tuple[int, int]) -> None:
+    assert hat_from_misalignment(v_px, deadband_px=10.0) == hat
+
+
+def test_it_acts_on_what_it_saw_a_reaction_time_ago() -> None:
+    run = Run(reaction_time_s=0.3)
+    far = allowing(Phase.NAVIGATION, cue=Cue.ADVANCE, carina_distance_m=0.1, zone=Zone.I)
+    assert all(a.axes[1] == 0.0 for a in run.hold(far, 0.28))  # nothing seen yet
+    assert run.hold(far, 0.05)[-1].axes[1] > 0.5  # advancing
+    near = replace(far, cue=Cue.WITHDRAW, carina_distance_m=0.005, zone=Zone.III)
+    early = run.hold(near, 0.25)
+    assert all(a.axes[1] > 0 for a in early)  # still reacting to the old view
+    assert run.hold(near, 0.1)[-1].axes[1] < 0  # then pulls back
+
+
+def test_it_asks_for_the_next_phase_only_when_allowed() -> None:
+    run = Run(reaction_time_s=0.0)
+    assert requests(run.hold(Percept(phase=Phase.IDLE), 0.5)) == []
+    assert requests(run.hold(allowing(Phase.IDLE), 0.5)) == [Phase.APPROACH]  # once
+
+
+def test_approach_presses_the_face_button_and_waits_for_the_arm() -> None:
+    run = Run(reaction_time_s=0.0, face_button=2, press_s=0.2)
+    moving = allowing(Phase.APPROACH, arm_moving=True, arm_waypoint="face")
+    out = run.hold(moving, 3.0)
+    pressed = [a.buttons[2] for a in out]
+    assert pressed[:19] == [True] * 19 and not any(pressed[21:])
+    assert requests(out) == []
+    done = run.hold(replace(moving, arm_moving=False, arm_waypoint=None), 0.5)
+    assert requests(done) == [Phase.FINE_ALIGNMENT]
+
+
+def test_navigation_advances_slows_and_reports_the_target() -> None:
+    run = Run(reaction_time_s=0.0, target_distance_m=0.02, settle_s=0.5)
+    far = run.hold(allowing(Phase.NAVIGATION, cue=Cue.ADVANCE, carina_distance_m=0.09), 0.2)
+    near = run.hold(allowing(Phase.NAVIGATION, cue=Cue.ADVANCE, carina_distance_m=0.035), 0.2)
+    assert far[-1].axes[1] > near[-1].axes[1] > 0
+    on = allowing(Phase.NAVIGATION, cue=Cue.MAINTAIN, carina_distance_m=0.021, zone=Zone.II)
+    out = run.hold(on, 1.0)
+    assert all(a.axes[1] == 0.0 for a in out)
+    assert requests(out) == [Phase.TARGET_REACHED]
+    assert run.op.corrective_withdrawals == 0
+
+
+def test_a_withdraw_cue_is_one_corrective_withdrawal_until_cleared() -> None:
+    run = Run(reaction_time_s=0.0, target_distance_m=0.02)
+    close = allowing(Phase.NAVIGATION, cue=Cue.WITHDRAW, carina_distance_m=0.008, zone=Zone.III)
+    out = run.hold(close, 0.5)
+    assert all(a.axes[1] < 0 for a in out)
+    assert sum(a.withdrawal_started for a in out) == 1
+    # back in Zone II but not yet at 2 cm: keeps withdrawing, no new count
+    mid = allowing(Phase.NAVIGATION, cue=Cue.MAINTAIN, carina_distance_m=0.015, zone=Zone.II)
+    assert all(a.axes[1] < 0 for a in run.hold(mid, 0.3))
+    clear = replace(mid, carina_distance_m=0.021)
+    assert run.hold(clear, 0.1)[-1].axes[1] == 0.0
+    run.hold(close, 0.1)
+    assert run.op.corrective_withdrawals == 2
+
+
+def test_without_a_distance_it_creeps_only_on_advance() -> None:
+    run = Run(reaction_time_s=0.0)
+    assert run.hold(allowing(Phase.NAVIGATION, cue=Cue.ADVANCE), 0.1)[-1].axes[1] > 0
+    assert run.hold(allowing(Phase.NAVIGATION, cue=Cue.MAINTAIN), 0.1)[-1].axes[1] == 0.0
+    assert run.hold(allowing(Phase.NAVIGATION), 0.1)[-1].axes[1] == 0.0
+
+
+def test_railroading_advances_until_the_tube_shows_then_withdraws_the_fob() -> None:
+    run = Run(reaction_time_s=0.0, withdrawn_m=0.005)
+    assert run.hold(allowing(Phase.RAILROADING), 0.2)[-1].axes[1] > 0
+    shown = run.hold(allowing(Phase.RAILROADING, et_tip_visible=True), 0.2)
+    assert shown[-1].axes[1] == 0.0 and requests(shown) == [Phase.FOB_WITHDRAWAL]
+    back = run.hold(allowing(Phase.FOB_WITHDRAWAL, fob_insertion_m=0.2), 0.2)
+    assert back[-1].axes[1] < 0 and requests(back) == []
+    out = run.hold(allowing(Phase.FOB_WITHDRAWAL, fob_insertion_m=0.003), 0.2)
+    assert requests(out) == [Phase.ARM_RETRACTION]
+
+
+def test_noise_is_seeded() -> None:
+    percept = allowing(Phase.NAVIGATION, cue=Cue.ADVANCE, carina_distance_m=0.08)
+    profile = {"stick_noise": 0.05, "tremor_amplitude": 0.02, "reaction_jitter_s": 0.05}
+    a = [x.axes for x in Run(seed=3, **profile).hold(percept, 1.0)]
+    b = [x.axes for x in Run(seed=3, **profile).hold(percept, 1.0)]
+    c = [x.axes for x in Run(seed=4, **profile).hold(percept, 1.0)]
+    assert a == b and a != c
+    assert all(-1.0 <= v <= 1.0 for axes in a for v in axes)
