@@ -109,6 +109,15 @@ class ServiceHost(Generic[C]):
             self.deadline_misses += 1
             self._next_step_ns = after
 
+    @property
+    def next_step_ns(self) -> int:
+        """When the next :meth:`tick` is due, on the host's monotonic clock."""
+        return self._next_step_ns
+
+    def abandon(self) -> None:
+        """Drop the node as a crash would: its liveliness goes, no last health, no close."""
+        self._alive.close()
+
     def run(self) -> None:
         while not self.stop.is_set():
             self.tick()
