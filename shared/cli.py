@@ -32,6 +32,7 @@ COMMAND_MODULES = (
     "bris.services.mpc.commands",
     "bris.services.supervisor.commands",
     "bris.services.console.commands",
+    "bris.services.trials.commands",
 )
 
 

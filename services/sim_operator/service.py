@@ -115,6 +115,10 @@ class SimOperatorNode:
                 self._seen_distance_m = max(0.0, truth.tip_carina_distance_m + self._bias_m + noise)
         return {"misalignment_px": self._seen_lumen, "carina_distance_m": self._seen_distance_m}
 
+    @property
+    def corrective_withdrawals(self) -> int:
+        return self._core.corrective_withdrawals
+
     def step(self, now_mono_ns: int) -> None:
         if self._start_ns is None:
             self._start_ns = now_mono_ns

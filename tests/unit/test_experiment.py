@@ -1,0 +1,93 @@
+"""The experiment's protocol, its summary figures and the report, on synthetic results."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from bris.services.trials.experiment import PAPER, Protocol, paper_protocol, summarise
+from bris.services.trials.metrics import TrialResult
+from bris.services.trials.report import write_report
+
+
+def result(condition: str, seed: int, airway: str = "standard", **kw: Any) -> TrialResult:
+    fields: dict[str, Any] = {
+        "airway": airway,
+        "seed": seed,
+        "condition": condition,
+        "completed": True,
+        "success": True,
+        "final_phase": "complete",
+        "final_et_carina_mm": 21.0,
+        "placement_error_mm": 1.0,
+        "depth_error_mm": 2.0,
+        "endobronchial": False,
+        "oesophageal": False,
+        "wall_contacts": 2,
+        "corrective_withdrawals": 1,
+        "zone3_entries": 0,
+        "stick_variance": 0.1,
+        "time_to_intubate_s": 60.0,
+        "sim_time_s": 70.0,
+        "phase_timeline": [(0.0, "idle")],
+        "faults": [],
+    }
+    return TrialResult(**(fields | kw))
+
+
+def test_the_paper_protocol_is_48_guided_and_16_of_each_comparison() -> None:
+    specs = paper_protocol().specs()
+    by = {c: [s for s in specs if s.condition == c] for c in ("guided", "baseline", "unguided")}
+    assert len(by["guided"]) == 48 and len(by["baseline"]) == 16 and len(by["unguided"]) == 16
+    assert {s.airway for s in by["guided"]} == {"standard", "constrained"}
+    guided = {(s.airway, s.seed) for s in by["guided"]}
+    assert {(s.airway, s.seed) for s in by["unguided"]} <= guided  # repeats of guided trials
+    assert len(guided) == 48  # distinct seeds
+
+
+def test_a_protocol_honours_its_airways() -> None:
+    specs = Protocol(("my-airway.json",), 2, 1, 1).specs()
+    assert {s.airway for s in specs} == {"my-airway.json"} and len(specs) == 4
+
+
+def test_summary_figures() -> None:
+    results = [
+        result("guided", 1, depth_error_mm=-1.0, stick_variance=0.1),
+        result("guided", 2, depth_error_mm=3.0, placement_error_mm=25.0, stick_variance=0.2),
+        result("guided", 3, success=False, endobronchial=True, depth_error_mm=None),
+        result("baseline", 1, stick_variance=0.2),
+        result("baseline", 2, stick_variance=0.4),
+        result("unguided", 1, wall_contacts=3, corrective_withdrawals=2),
+    ]
+    s = summarise(results)
+    assert s["trials"] == 3
+    assert s["success_rate"] == pytest.approx(2 / 3)
+    assert s["depth_mae_mm"] == pytest.approx(2.0)  # |−1| and |3|
+    assert s["depth_sd_mm"] == pytest.approx(2**0.5)
+    assert s["within_20mm"] == pytest.approx(2 / 3)
+    assert s["variance_reduction"] == pytest.approx(1 - 0.15 / 0.3)  # paired on seeds 1, 2
+    assert s["ablation_wall_contacts_increase"] == pytest.approx(0.5)  # 3 vs 2 on seed 1
+    assert s["ablation_withdrawals_increase"] == pytest.approx(1.0)
+    assert s["endobronchial"] == 1 and s["oesophageal"] == 0
+    assert set(PAPER) <= set(s)
+
+
+def test_no_comparison_trials_leave_those_figures_empty() -> None:
+    s = summarise([result("guided", 1)])
+    assert s["variance_reduction"] is None and s["ablation_wall_contacts_increase"] is None
+
+
+def test_report_sets_each_figure_beside_the_papers(tmp_path: Path) -> None:
+    results = [result("guided", 1), result("baseline", 1, stick_variance=0.3)]
+    results.append(result("unguided", 1, wall_contacts=4))
+    results.append(
+        result("guided", 2, airway="constrained", success=False, final_phase="navigation")
+    )
+    path = write_report(tmp_path, summarise(results), results, PAPER)
+    text = path.read_text()
+    assert "| success rate | 50% | 100% |" in text
+    assert "| wall contacts without guidance | +100% | +52% |" in text
+    assert "constrained seed 2: ended in navigation" in text
+    assert (tmp_path / "experiment.png").stat().st_size > 10_000
