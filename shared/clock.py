@@ -20,6 +20,11 @@ class Clock(Protocol):
         """Wait until the deadline or until ``stop`` is set; True if stopped."""
         ...
 
+    def wait_event(self, event: threading.Event, monotonic_deadline_ns: int) -> bool:
+        """Wait for ``event`` until the deadline; True if it is set. A manual clock does not
+        wait: in lockstep every message has arrived (delivery is synchronous)."""
+        ...
+
 
 class WallClock:
     def now_ns(self) -> int:
@@ -33,6 +38,10 @@ class WallClock:
         if remaining_s > 0:
             return stop.wait(remaining_s)
         return stop.is_set()
+
+    def wait_event(self, event: threading.Event, monotonic_deadline_ns: int) -> bool:
+        remaining_s = (monotonic_deadline_ns - time.monotonic_ns()) / 1e9
+        return event.wait(remaining_s) if remaining_s > 0 else event.is_set()
 
 
 class ManualClock:
@@ -68,3 +77,7 @@ class ManualClock:
                 self._wall_ns += monotonic_deadline_ns - self._mono_ns
                 self._mono_ns = monotonic_deadline_ns
         return stop.is_set()
+
+    def wait_event(self, event: threading.Event, monotonic_deadline_ns: int) -> bool:
+        """No waiting in lockstep: what was delivered has been delivered (synchronously)."""
+        return event.is_set()

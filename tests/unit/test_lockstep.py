@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import threading
+import time
+
 import numpy as np
 
 from bris.schemas import messages as m
 from bris.schemas.topics import Topics
 from bris.services.trials.lockstep import LockstepStack
 from bris.services.trials.rig import DEFINITION as RIG
+from bris.shared.clock import ManualClock, WallClock
 
 
 def rig_stack(*assignments: str) -> LockstepStack:
@@ -85,3 +89,15 @@ def test_same_seed_same_trajectory() -> None:
 
     a, b = trajectory(5), trajectory(5)
     assert a.shape[0] >= 20 and np.array_equal(a, b)
+
+
+def test_clocks_wait_for_an_event_only_in_real_time() -> None:
+    event = threading.Event()
+    manual = ManualClock()
+    began = time.monotonic()
+    assert manual.wait_event(event, manual.monotonic_ns() + 10**9) is False
+    assert time.monotonic() - began < 0.5  # a manual clock never waits
+    wall = WallClock()
+    assert wall.wait_event(event, wall.monotonic_ns() + 20_000_000) is False  # waited 20 ms
+    event.set()
+    assert manual.wait_event(event, 0) and wall.wait_event(event, wall.monotonic_ns() + 10**9)
