@@ -431,3 +431,19 @@ class SimTruth(Message):
     contact_force_total_n: NonNegative
     in_bronchus: Literal["left", "right"] | None = None
     in_oesophagus: bool = False
+
+
+class SimContacts(Message):
+    """Wall contacts of the FOB and of the ET tube at one instant (simulator ground truth).
+
+    The FOB's are MuJoCo's contacts and forces; the ET tube is kinematic in the simulator,
+    so its forces are the soft wall's push-back at the measured overlap."""
+
+    fob_count: Count = Field(description="FOB-airway contacts (walls, cords, epiglottis)")
+    fob_force_max_n: NonNegative
+    fob_force_total_n: NonNegative
+    et_count: Count = Field(description="ET tube-airway contacts")
+    et_force_max_n: NonNegative
+    et_force_total_n: NonNegative
+    fob_mouthpiece_count: Count = 0
+    et_mouthpiece_count: Count = 0

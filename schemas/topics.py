@@ -98,6 +98,7 @@ class Topics:
     HEALTH = _t(f"health/{NAME_SLOT}", m.ServiceHealth, Kind.DIAGNOSTIC, 1.0)
     # simulator ground truth: evaluation only
     SIM_TRUTH = _t("sim/truth/state", m.SimTruth, Kind.TRUTH, 50.0)
+    SIM_CONTACTS = _t("sim/truth/contacts", m.SimContacts, Kind.TRUTH, 50.0)
 
     @classmethod
     def all(cls) -> Iterator[Topic[Message]]:

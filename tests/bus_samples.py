@@ -192,6 +192,17 @@ def _builders() -> dict[type[Message], Callable[[Header], Message]]:
             contact_force_total_n=0.5,
             in_bronchus="right",
         ),
+        m.SimContacts: lambda h: m.SimContacts(
+            header=h,
+            fob_count=3,
+            fob_force_max_n=0.4,
+            fob_force_total_n=0.9,
+            et_count=2,
+            et_force_max_n=1.5,
+            et_force_total_n=2.5,
+            fob_mouthpiece_count=1,
+            et_mouthpiece_count=0,
+        ),
     }
 
 

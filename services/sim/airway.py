@@ -20,12 +20,23 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 
 from bris.schemas.messages import Zone
+
+if TYPE_CHECKING:
+    from bris.services.sim.mesh_airway import ImportedAirway
 
 #: Built-in spec names usable wherever a spec file is.
 BUILTIN_NAMES = ("standard", "constrained")
@@ -39,54 +50,203 @@ class AirwaySpecError(ValueError):
     """A spec that does not load; the message names the field."""
 
 
+Point3 = tuple[float, float, float]
+BranchName = Literal["right_bronchus", "left_bronchus", "oesophagus"]
+MESH_SUFFIXES = (".stl", ".obj")
+
+
+class AirwayMesh(BaseModel):
+    """An external airway surface (a CT segmentation, say) with its centreline and carina.
+
+    Points and files are in ``units``. Relative file paths are relative to the spec file
+    (to the working directory for a spec built in Python). With ``align`` the whole airway
+    is moved into the airway frame: the centreline's first point (where the FOB enters, at
+    the incisors) to the origin, its first 10 mm along -x, the carina straight below (-z).
+    See :mod:`bris.services.sim.mesh_airway` for how it is rendered and collided.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+    surface_file: Path = Field(description="STL (binary or ASCII) or OBJ: the lumen's wall")
+    centreline: tuple[Point3, ...] | None = Field(
+        default=None, description="incisors to carina, inline; or centreline_file"
+    )
+    centreline_file: Path | None = Field(
+        default=None, description="text, one point a line: x y z (or x,y,z); # comments"
+    )
+    carina: Point3 = Field(description="the carina ridge; ground truth measures to it")
+    glottis: Point3 | None = Field(
+        default=None, description="a point at the glottis; default: the narrowest section"
+    )
+    branches: dict[BranchName, tuple[Point3, ...]] = Field(
+        default_factory=dict,
+        description="optional centrelines of the main bronchi and oesophagus, from their start",
+    )
+    units: Literal["m", "mm"] = Field(default="m", description="of the files and points")
+    align: bool = Field(default=True, description="move the airway into the airway frame")
+    mouthpiece_exit_s_m: float | None = Field(
+        default=None,
+        gt=0.0,
+        description="where the mouthpiece channel ends, m along the centreline; default: "
+        "where the centreline has turned 80°, at most 15 mm above the glottis",
+    )
+
+    def __hash__(self) -> int:  # the dict of branches is not hashable; its items are
+        return hash(
+            (
+                self.surface_file,
+                self.centreline,
+                self.centreline_file,
+                self.carina,
+                self.glottis,
+                tuple(sorted(self.branches.items())),
+                self.units,
+                self.align,
+                self.mouthpiece_exit_s_m,
+            )
+        )
+
+    @property
+    def unit_m(self) -> float:
+        return 0.001 if self.units == "mm" else 1.0
+
+    @field_validator("surface_file", "centreline_file", mode="after")
+    @classmethod
+    def _resolve(cls, value: Path | None, info: ValidationInfo) -> Path | None:
+        if value is None:
+            return None
+        base = (info.context or {}).get("spec_dir")
+        path = value if value.is_absolute() or base is None else Path(base) / value
+        path = path.resolve()
+        if not path.is_file():
+            raise ValueError(f"no such file: {path}")
+        if info.field_name == "surface_file" and path.suffix.lower() not in MESH_SUFFIXES:
+            raise ValueError(f"{path.name}: expected an STL or OBJ file (.stl, .obj)")
+        return path
+
+    @field_validator("branches", mode="after")
+    @classmethod
+    def _branch_points(cls, value: dict[str, tuple[Point3, ...]]) -> dict[str, tuple[Point3, ...]]:
+        for name, points in value.items():
+            if len(points) < 2:
+                raise ValueError(f"{name}: a centreline needs at least 2 points")
+        return value
+
+    @model_validator(mode="after")
+    def _one_centreline(self) -> AirwayMesh:
+        if (self.centreline is None) == (self.centreline_file is None):
+            raise ValueError("give exactly one of centreline and centreline_file")
+        if self.centreline is not None and len(self.centreline) < 3:
+            raise ValueError("centreline: at least 3 points, incisors to carina")
+        return self
+
+
 class AirwaySpec(BaseModel):
     """Parametric adult airway. Lengths in metres, angles in degrees."""
 
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
-    name: str = Field(default="standard", min_length=1, max_length=64)
-    variant: Literal["standard", "constrained"] = "standard"
-    sex: Literal["male", "female"] = "male"
+    name: str = Field(description="a label", default="standard", min_length=1, max_length=64)
+    variant: Literal["standard", "constrained"] = Field(
+        default="standard",
+        description="which built-in it derives from (Cormack–Lehane I / difficult)",
+    )
+    sex: Literal["male", "female"] = Field(
+        default="male", description="recorded with the data (lengths are set by the fields)"
+    )
     # mouth and oral cavity
     mouth_opening_m: float = Field(default=0.045, ge=0.02, le=0.06, description="inter-incisor")
-    oral_length_m: float = Field(default=0.055, ge=0.04, le=0.09)
-    oral_radius_m: float = Field(default=0.018, ge=0.008, le=0.03)
+    oral_length_m: float = Field(
+        description="incisors to the oropharyngeal bend, along the oral axis",
+        default=0.055,
+        ge=0.04,
+        le=0.09,
+    )
+    oral_radius_m: float = Field(
+        description="half-width of the oral cavity (height: half the mouth opening)",
+        default=0.018,
+        ge=0.008,
+        le=0.03,
+    )
     tongue_intrusion_m: float = Field(
         default=0.0, ge=0.0, le=0.02, description="tongue base pushed up into the view"
     )
     # oropharynx
-    bend_radius_m: float = Field(default=0.030, ge=0.015, le=0.06)
+    bend_radius_m: float = Field(
+        description="radius of the oropharyngeal bend (tighter with limited neck extension)",
+        default=0.030,
+        ge=0.015,
+        le=0.06,
+    )
     bend_angle_deg: float = Field(
         default=95.0, ge=70.0, le=130.0, description="oral axis → laryngeal axis"
     )
-    pharynx_radius_m: float = Field(default=0.016, ge=0.008, le=0.025)
+    pharynx_radius_m: float = Field(
+        description="radius of the oro- and hypopharynx", default=0.016, ge=0.008, le=0.025
+    )
     pharynx_length_m: float = Field(default=0.025, ge=0.01, le=0.05, description="to glottis")
     # larynx
-    epiglottis_length_m: float = Field(default=0.030, ge=0.015, le=0.045)
+    epiglottis_length_m: float = Field(
+        description="free flap above the laryngeal inlet", default=0.030, ge=0.015, le=0.045
+    )
     epiglottis_tilt_deg: float = Field(
         default=35.0, ge=0.0, le=80.0, description="into the lumen; a floppy one hides the cords"
     )
     rima_length_m: float = Field(default=0.020, ge=0.017, le=0.023, description="antero-post.")
     rima_width_m: float = Field(default=0.010, ge=0.005, le=0.014, description="posterior")
-    subglottis_length_m: float = Field(default=0.015, ge=0.01, le=0.025)
+    subglottis_length_m: float = Field(
+        description="glottis to the first tracheal ring", default=0.015, ge=0.01, le=0.025
+    )
     # trachea
-    trachea_length_m: float = Field(default=0.110, ge=0.10, le=0.13)
-    trachea_diameter_m: float = Field(default=0.018, ge=0.013, le=0.022)
-    cartilage_rings: int = Field(default=18, ge=14, le=22)
+    trachea_length_m: float = Field(description="adult 10–13 cm", default=0.110, ge=0.10, le=0.13)
+    trachea_diameter_m: float = Field(
+        description="adult 15–20 mm (female smaller)", default=0.018, ge=0.013, le=0.022
+    )
+    cartilage_rings: int = Field(
+        description="C-shaped, open posteriorly (drawn, not felt)", default=18, ge=14, le=22
+    )
     # carina and main bronchi
-    right_bronchus_angle_deg: float = Field(default=25.0, ge=15.0, le=35.0)
-    left_bronchus_angle_deg: float = Field(default=45.0, ge=35.0, le=55.0)
-    right_bronchus_diameter_m: float = Field(default=0.015, ge=0.010, le=0.018)
-    left_bronchus_diameter_m: float = Field(default=0.012, ge=0.008, le=0.015)
-    right_bronchus_length_m: float = Field(default=0.025, ge=0.015, le=0.035)
-    left_bronchus_length_m: float = Field(default=0.050, ge=0.035, le=0.060)
+    right_bronchus_angle_deg: float = Field(
+        description="off the tracheal axis (right + left: the subcarinal angle, 60–80°)",
+        default=25.0,
+        ge=15.0,
+        le=35.0,
+    )
+    left_bronchus_angle_deg: float = Field(
+        description="off the tracheal axis", default=45.0, ge=35.0, le=55.0
+    )
+    right_bronchus_diameter_m: float = Field(
+        description="wider than the left", default=0.015, ge=0.010, le=0.018
+    )
+    left_bronchus_diameter_m: float = Field(
+        description="narrower than the right", default=0.012, ge=0.008, le=0.015
+    )
+    right_bronchus_length_m: float = Field(
+        description="carina to the upper-lobe take-off", default=0.025, ge=0.015, le=0.035
+    )
+    left_bronchus_length_m: float = Field(
+        description="carina to the lobar division", default=0.050, ge=0.035, le=0.060
+    )
     # oesophagus, behind the larynx
-    oesophagus_diameter_m: float = Field(default=0.016, ge=0.010, le=0.022)
+    oesophagus_diameter_m: float = Field(
+        default=0.016,
+        ge=0.010,
+        le=0.022,
+        description="behind the larynx: a misplacement is possible",
+    )
     oesophagus_length_m: float = Field(default=0.080, ge=0.04, le=0.15, description="modelled")
     wall_thickness_m: float = Field(default=0.003, ge=0.001, le=0.006, description="party wall")
     # seeded anatomical variation (fraction of each range's half-width, 0 = none)
-    variation: float = Field(default=0.0, ge=0.0, le=1.0)
-    seed: int | None = None
+    variation: float = Field(
+        description="seeded anatomical variation: a fraction of each range's half-width",
+        default=0.0,
+        ge=0.0,
+        le=1.0,
+    )
+    seed: int | None = Field(default=None, description="seed of the variation (none: no variation)")
+    # an external surface instead of the parametric lumen (the anatomy fields above are then
+    # unused but for subglottis_length_m and cartilage_rings)
+    mesh: AirwayMesh | None = Field(default=None, description="external surface (STL/OBJ)")
 
     @model_validator(mode="after")
     def _plausible(self) -> AirwaySpec:
@@ -158,13 +318,17 @@ def load_spec(name_or_path: str | Path) -> AirwaySpec:
         except json.JSONDecodeError as exc:
             raise AirwaySpecError(f"{path}: not JSON: {exc}") from None
         try:
-            spec = AirwaySpec.model_validate(data)
+            spec = AirwaySpec.model_validate(data, context={"spec_dir": path.parent})
         except ValidationError as exc:
             problems = "; ".join(
                 f"{'.'.join(str(p) for p in e['loc']) or '(spec)'}: {e['msg']}"
                 for e in exc.errors()
             )
             raise AirwaySpecError(f"{path}: {problems}") from None
+        if spec.mesh is not None:
+            from bris.services.sim.mesh_airway import check_mesh
+
+            check_mesh(spec.mesh, where=str(path))  # an unreadable mesh fails here, not later
     return varied(spec) if spec.variation > 0 and spec.seed is not None else spec
 
 
@@ -232,6 +396,8 @@ class AirwayGeometry:
     trachea_start_s_m: float
     carina_s_m: float
     branches: tuple[Branch, ...]
+    #: An imported surface (``spec.mesh``): the mesh and the tubes measured from it.
+    imported: ImportedAirway | None = None
 
     @property
     def carina_m(self) -> np.ndarray:
@@ -244,7 +410,14 @@ class AirwayGeometry:
         return np.array([np.interp(s, self.arclength_m, self.centreline_m[:, k]) for k in range(3)])
 
     def branch(self, name: str) -> Branch:
-        return next(b for b in self.branches if b.name == name)
+        for b in self.branches:
+            if b.name == name:
+                return b
+        have = ", ".join(b.name for b in self.branches) or "none"
+        raise KeyError(f"this airway has no {name} (it has: {have})")
+
+    def has_branch(self, name: str) -> bool:
+        return any(b.name == name for b in self.branches)
 
     def locate(self, point_m: np.ndarray) -> AirwayLocation:
         """Where a point is: the nearest path (main or a branch) and distances along it."""
@@ -297,6 +470,10 @@ class ZoneThresholds:
 
 
 def build_geometry(spec: AirwaySpec) -> AirwayGeometry:
+    if spec.mesh is not None:
+        from bris.services.sim.mesh_airway import build_imported_geometry
+
+        return build_imported_geometry(spec)
     step = CENTRELINE_STEP_M
     inward = np.array([-1.0, 0.0, 0.0])  # along the oral axis, into the mouth
     down = np.array([0.0, 0.0, -1.0])

@@ -70,8 +70,9 @@ plus a capstan share of the tension, updated every step in :mod:`world` - the hy
 
 ET tube (ID 8 mm, OD 11 mm): rides coaxially over the FOB on its own lead screw; its tip is
 the FOB centreline point at the ET axis' arc length (computed in :mod:`world`), drawn as
-translucent tube segments on mocap bodies. Simplification: it has no collision and does not
-stiffen the FOB (the FOB is its guide).
+translucent tube segments on mocap bodies. Simplification: it takes no part in the physics and
+does not stiffen the FOB (the FOB is its guide); its overlap with the walls is measured on
+demand and reported as contacts with a soft-wall force (``SimWorld.et_contacts``).
 """
 
 from __future__ import annotations
@@ -131,6 +132,9 @@ class FobParams:
     et_outer_diameter_m: float = 0.011
     et_segments: int = 14
     et_segment_length_m: float = 0.018
+    #: The soft wall against the (kinematic) ET tube: force per metre of overlap, N/m, as the
+    #: walls' contact softness gives a FOB link (solref 4 ms: about 4 kN/m).
+    et_wall_stiffness_n_m: float = 4000.0
 
     @property
     def radius_m(self) -> float:
@@ -462,8 +466,89 @@ def _straight_lumen(
     )
 
 
+def _overview_camera(lumens: Sequence[Lumen], fovy_deg: float) -> Pose:
+    """From the patient's left, the sagittal section, cranial up, framing the airway and the
+    mouthpiece's outer end."""
+    rims = [
+        lumen.centre_m + sign * np.maximum(lumen.semi_p_m, lumen.semi_l_m)[:, None] * axis_dir
+        for lumen in lumens
+        for axis_dir in (np.array([1.0, 0, 0]), np.array([0, 0, 1.0]))
+        for sign in (-1.0, 1.0)
+    ]
+    cloud = np.concatenate([*rims, np.array([[0.04, 0.0, 0.0]])])
+    lo, hi = cloud.min(axis=0), cloud.max(axis=0)
+    centre = 0.5 * (lo + hi)
+    extent = 1.1 * float(max(hi[2] - lo[2], hi[0] - lo[0]))
+    distance = 0.5 * extent / math.tan(math.radians(0.5 * fovy_deg))
+    return _look_at(
+        centre + np.array([0.0, distance, 0.0]), centre, up_hint=np.array([0.0, 0.0, 1.0])
+    )
+
+
+def imported_layout(geometry: AirwayGeometry) -> AirwayLayout:
+    """The layout of an imported airway (:mod:`mesh_airway`): its measured tubes, the main
+    one capped at the carina and every branch at its end; the mouthpiece channel along the
+    centreline to its exit; no parametric glottis, cords or epiglottis (the surface has its
+    own, seen but not collided)."""
+    imported = geometry.imported
+    if imported is None:
+        raise ValueError("not an imported airway")
+    lumens = tuple(
+        Lumen(
+            name=tube.name,
+            s_m=tube.s_m,
+            centre_m=tube.centre_m,
+            tangent=tube.tangent,
+            axis_p=tube.axis_p,
+            axis_l=tube.axis_l,
+            semi_p_m=tube.semi_p_m,
+            semi_l_m=tube.semi_l_m,
+            cap_end=True,
+            texture="mucosa",
+        )
+        for tube in imported.tubes
+    )
+    main = lumens[0]
+    glottis_k = int(np.argmin(np.abs(main.s_m - geometry.glottis_s_m)))
+    semi_p, semi_l = float(main.semi_p_m[glottis_k]), float(main.semi_l_m[glottis_k])
+    rima = Rima(
+        centre_m=main.centre_m[glottis_k],
+        axis_p=main.axis_p[glottis_k],
+        axis_l=main.axis_l[glottis_k],
+        anterior_p_m=-semi_p,
+        posterior_p_m=semi_p,
+        posterior_width_m=semi_l,
+    )
+    channel = _mouthpiece_channel(main, imported.oral_end_s_m, imported.channel_exit_s_m)
+    exit_k = len(channel.s_m) - 1
+    mp_pos = (
+        channel.centre_m[exit_k]
+        - (CHANNEL_RADIUS_M + CHANNEL_WALL_M + 0.002) * channel.axis_p[exit_k]
+        + 0.002 * channel.tangent[exit_k]
+    )
+    mouthpiece = _look_at(mp_pos, rima.centre_m, up_hint=-geometry.posterior)
+    fovy = 40.0
+    return AirwayLayout(
+        geometry=geometry,
+        lumens=lumens,
+        rima=rima,
+        glottis_lumen=main.name,
+        floor_s_m=geometry.glottis_s_m - 0.012,
+        epiglottis_base_m=rima.centre_m,
+        epiglottis_dir=-geometry.axis,
+        epiglottis_length_m=0.0,
+        epiglottis_width_m=0.0,
+        mouthpiece_camera=mouthpiece,
+        channel=channel,
+        overview_camera=_overview_camera(lumens, fovy),
+        overview_fovy_deg=fovy,
+    )
+
+
 def airway_layout(geometry: AirwayGeometry) -> AirwayLayout:
     """The tubes, caps, glottis and cameras of the airway, from its geometry."""
+    if geometry.imported is not None:
+        return imported_layout(geometry)
     spec = geometry.spec
     s_all, line = geometry.arclength_m, geometry.centreline_m
     tangent, posterior, left = _main_frames(line)
@@ -659,23 +744,8 @@ def airway_layout(geometry: AirwayGeometry) -> AirwayLayout:
     target = rima.centre_m + 0.5 * (rima_anterior + rima_posterior) * rima.axis_p
     mouthpiece = _look_at(mp_pos, target, up_hint=-back)
 
-    # Overview: from the patient's left, the sagittal section, cranial up, framing the airway
-    # and the mouthpiece's outer end.
-    rims = [
-        lumen.centre_m + sign * np.maximum(lumen.semi_p_m, lumen.semi_l_m)[:, None] * axis_dir
-        for lumen in (upper_lumen, trachea_lumen, oes_lumen, *bronchi)
-        for axis_dir in (np.array([1.0, 0, 0]), np.array([0, 0, 1.0]))
-        for sign in (-1.0, 1.0)
-    ]
-    cloud = np.concatenate([*rims, np.array([[0.04, 0.0, 0.0]])])
-    lo, hi = cloud.min(axis=0), cloud.max(axis=0)
-    centre = 0.5 * (lo + hi)
     fovy = 40.0
-    extent = 1.1 * float(max(hi[2] - lo[2], hi[0] - lo[0]))
-    distance = 0.5 * extent / math.tan(math.radians(0.5 * fovy))
-    overview = _look_at(
-        centre + np.array([0.0, distance, 0.0]), centre, up_hint=np.array([0.0, 0.0, 1.0])
-    )
+    overview = _overview_camera((upper_lumen, trachea_lumen, oes_lumen, *bronchi), fovy)
     lumens = (upper_lumen, trachea_lumen, oes_lumen, *bronchi)
     return AirwayLayout(
         geometry=geometry,
@@ -771,7 +841,8 @@ def wall_boxes(layout: AirwayLayout) -> list[Box]:
         for end, flag in ((0, lumen.cap_start), (len(lumen.s_m) - 1, lumen.cap_end)):
             if flag:
                 boxes.extend(_cap_boxes(layout, lumen, end))
-    boxes.extend(_glottis_boxes(layout))
+    if layout.geometry.imported is None:
+        boxes.extend(_glottis_boxes(layout))
     return boxes
 
 
@@ -785,7 +856,8 @@ CHANNEL_COLLIDE_BEFORE_BEND_M = 0.012
 def channel_boxes(layout: AirwayLayout) -> list[Box]:
     """The mouthpiece channel's wall (rigid plastic) round the bend, as boxes."""
     channel = layout.channel
-    oral_end = layout.geometry.spec.oral_length_m
+    imported = layout.geometry.imported
+    oral_end = layout.geometry.spec.oral_length_m if imported is None else imported.oral_end_s_m
     outside = float(channel.s_m[0] + 0.025)  # the channel starts 25 mm outside the mouth
     keep = channel.s_m >= outside + oral_end - CHANNEL_COLLIDE_BEFORE_BEND_M
     part = Lumen(
@@ -919,6 +991,8 @@ class Mesh:
 
 def visual_meshes(layout: AirwayLayout) -> list[Mesh]:
     """Inner surfaces of every lumen (and caps), split into left half (group 2) and the rest."""
+    if layout.geometry.imported is not None:
+        return _imported_meshes(layout)
     meshes: list[Mesh] = []
     for lumen in layout.lumens:
         meshes.extend(
@@ -934,6 +1008,30 @@ def visual_meshes(layout: AirwayLayout) -> list[Mesh]:
     glottis = _cap_surface(layout, lumen, k, rima=layout.rima)
     if glottis is not None:
         meshes.extend(_split_left("glottis", glottis, "mucosa"))
+    meshes.extend(_split_left("mouthpiece", _tube_surface(None, layout.channel), "mouthpiece"))
+    return meshes
+
+
+def _imported_meshes(layout: AirwayLayout) -> list[Mesh]:
+    """The imported surface (tracheal texture below the glottis, mucosa above) and the
+    mouthpiece, each split into the left half (group 2) and the rest."""
+    from bris.services.sim.mesh_airway import surface_texcoords
+
+    geometry = layout.geometry
+    imported = geometry.imported
+    if imported is None:
+        raise ValueError("not an imported airway")
+    verts, norms = imported.surface.vertices_m, imported.vertex_normals
+    faces = imported.surface.faces
+    uvs, in_trachea = surface_texcoords(geometry)
+    trachea_face = np.all(in_trachea[faces], axis=1)
+    meshes: list[Mesh] = []
+    for name, mask, texture in (
+        ("wall_imported_upper", ~trachea_face, "mucosa"),
+        ("wall_imported_trachea", trachea_face, "trachea"),
+    ):
+        if np.any(mask):
+            meshes.extend(_split_left(name, (verts, norms, uvs, faces[mask]), texture))
     meshes.extend(_split_left("mouthpiece", _tube_surface(None, layout.channel), "mouthpiece"))
     return meshes
 
@@ -1273,7 +1371,8 @@ def build_mjcf(
             f'<geom name="{mesh.name}" class="visual" mesh="{mesh.name}" '
             f'material="{mesh.material}" group="{mesh.group}"/>'
         )
-    lines.extend(_larynx_xml(layout))
+    if geometry.imported is None:
+        lines.extend(_larynx_xml(layout))
     lines.extend(_camera_xml(layout))
     chain_xml, link_names, hinge_names, rest_lengths = _fob_xml(fob, servo)
     lines.extend(chain_xml)

@@ -211,8 +211,9 @@ class GroundTruth:
     zone: Zone
     et_tip_position_m: np.ndarray
     et_location: AirwayLocation
-    contacts: ContactSummary
+    contacts: ContactSummary  # the FOB's, with the airway
     carina_m: np.ndarray
+    et_contacts: ContactSummary | None = None  # the ET tube's, with the airway
 
     @property
     def tip_carina_distance_m(self) -> float:
@@ -236,6 +237,25 @@ class GroundTruth:
             "in_bronchus": bronchus,
             "in_oesophagus": location.path == "oesophagus",
         }
+
+
+def contact_fields(
+    fob: ContactSummary,
+    et: ContactSummary,
+    fob_mouthpiece: ContactSummary | None = None,
+    et_mouthpiece: ContactSummary | None = None,
+) -> dict[str, Any]:
+    """Keyword arguments for ``SimContacts`` (less its header)."""
+    return {
+        "fob_count": int(fob.count),
+        "fob_force_max_n": float(fob.max_normal_n),
+        "fob_force_total_n": float(fob.total_normal_n),
+        "et_count": int(et.count),
+        "et_force_max_n": float(et.max_normal_n),
+        "et_force_total_n": float(et.total_normal_n),
+        "fob_mouthpiece_count": int(fob_mouthpiece.count) if fob_mouthpiece else 0,
+        "et_mouthpiece_count": int(et_mouthpiece.count) if et_mouthpiece else 0,
+    }
 
 
 def finite_carina_distance(

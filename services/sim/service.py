@@ -3,17 +3,24 @@
 It owns one :class:`SimWorld` and exposes the rig at the wire, as the hardware does: the
 Dynamixel bus (four XM430, IDs 1-4) and the stepper board each on a pseudo-terminal behind a
 stable symlink, so the real ``tendon-driver`` and ``linear-driver`` open them like serial
-ports. Each step, with both devices held (their pty threads wait), the servos' commands and
-the board's carriage positions go into the world, the physics advances in 2 ms substeps to
-the loop clock's time plus one period, and the servos' present values and the carriages' measured
-positions come back (:mod:`bris.services.sim.rig`). Then it publishes what the rig's sensors
+ports. Each step the servos' commands and the board's carriage positions go into the world,
+the physics advances in 2 ms substeps to the loop clock's time plus one period, and the
+servos' present values and the carriages' measured positions come back
+(:mod:`bris.services.sim.rig`); the devices are held (their pty threads wait) only while
+their registers are copied, never during the physics. Then it publishes what the rig's sensors
 would: the shape sensor's backbone and the tip state (with the sensor's noise and drift) at
 ``shape_hz``, the FOB and mouthpiece camera frames (JPEG; the FOB's through the endoscope's
-image formation) at their rates, at most one render per step, and the ground truth on
-``sim/truth/**`` at ``truth_hz``. Sample times are sim time. A step that overruns its period
-(a camera render) is caught up by extra substeps in the next steps, up to
+image formation) at their rates, and the ground truth on ``sim/truth/**`` at ``truth_hz``
+(the tip's state, and the FOB's and the ET tube's wall contacts).
+
+Cameras are rendered off the loop (:mod:`render_thread`): the loop hands a snapshot of the
+rig's pose to a render thread with its own GL context and goes on; the thread renders,
+forms the endoscope image, encodes and publishes, each frame stamped with the instant it
+shows. A slow renderer drops frames (counted, logged), it never holds the physics. A step
+that still overruns its period is caught up by extra substeps in the next steps, up to
 ``CATCH_UP_FACTOR`` periods per step, so sim time keeps to wall time while the CPU can (the
-real-time factor is logged every ``stats_period_s`` and is :attr:`SimNode.realtime_factor`).
+loop rate, the real-time factor and the render rate are logged every ``stats_period_s``;
+:attr:`SimNode.realtime_factor`).
 """
 
 from __future__ import annotations
@@ -28,16 +35,22 @@ import cv2
 import numpy as np
 from pydantic import Field
 
-from bris.schemas.messages import CameraId, ImageEncoding
+from bris.schemas.messages import CameraId, ImageEncoding, ImageFrame
 from bris.schemas.topics import Topics
 from bris.services.sim.airway import load_spec
+from bris.services.sim.render_thread import RenderWorker
 from bris.services.sim.rig import AxisFrame, RigCoupling
-from bris.services.sim.sensors import ShapeSensor, ShapeSensorParams, endoscope_image
+from bris.services.sim.sensors import (
+    ShapeSensor,
+    ShapeSensorParams,
+    contact_fields,
+    endoscope_image,
+)
 from bris.services.sim.wire.dynamixel_bus import DynamixelBus, xm430_bus
 from bris.services.sim.wire.pty_device import PtyDevice
 from bris.services.sim.wire.serve_stepper import board_config
 from bris.services.sim.wire.stepper_board import StepperBoard
-from bris.services.sim.world import Camera, SimWorld
+from bris.services.sim.world import Camera, RenderState, SimWorld
 from bris.shared.service import LoopConfig, Runtime, ServiceDefinition
 
 log = logging.getLogger("bris.sim")
@@ -78,6 +91,9 @@ class SimConfig(LoopConfig):
     shape_hz: float = Field(default=50.0, gt=0.0, le=500.0, description="backbone and tip")
     truth_hz: float = Field(default=50.0, ge=0.0, le=500.0, description="0: off")
     stats_period_s: float = Field(default=5.0, gt=0.0, description="log loop rate and RTF")
+
+
+_VIEW: dict[CameraId, Camera] = {CameraId.FOB: "tip", CameraId.MOUTHPIECE: "mouthpiece"}
 
 
 class _Schedule:
@@ -125,6 +141,7 @@ class SimNode:
         self._backbone = bus.publisher(Topics.BACKBONE)
         self._tip = bus.publisher(Topics.TIP_STATE)
         self._truth = bus.publisher(Topics.SIM_TRUTH)
+        self._contacts = bus.publisher(Topics.SIM_CONTACTS)
         self._cameras = {
             CameraId.FOB: bus.publisher(Topics.CAMERA_FOB),
             CameraId.MOUTHPIECE: bus.publisher(Topics.CAMERA_MOUTHPIECE),
@@ -133,18 +150,27 @@ class SimNode:
             CameraId.FOB: _Schedule(config.fob_camera_hz),
             CameraId.MOUTHPIECE: _Schedule(config.mouthpiece_camera_hz),
         }
-        self._pending: list[CameraId] = []
         self._truth_due = _Schedule(config.truth_hz)
+        self.frames: RenderWorker | None = None
         if config.fob_camera_hz or config.mouthpiece_camera_hz:
-            self.world.render("tip", config.camera_width_px, config.camera_height_px)  # warm GL
-        for link in (config.dynamixel_link, config.stepper_link):
-            link.parent.mkdir(parents=True, exist_ok=True)
-        now = time.monotonic()
-        self.dxl: PtyDevice[DynamixelBus] = PtyDevice(
-            xm430_bus(config.dynamixel_ids, now_s=now, ideal_response=False),
-            link=config.dynamixel_link,
-            name="sim-dxl",
-        )
+            self.frames = RenderWorker(
+                self.world,
+                self._send_frame,
+                width_px=config.camera_width_px,
+                height_px=config.camera_height_px,
+            )
+        try:
+            for link in (config.dynamixel_link, config.stepper_link):
+                link.parent.mkdir(parents=True, exist_ok=True)
+            self.dxl: PtyDevice[DynamixelBus] = PtyDevice(
+                xm430_bus(config.dynamixel_ids, now_s=time.monotonic(), ideal_response=False),
+                link=config.dynamixel_link,
+                name="sim-dxl",
+            )
+        except BaseException:
+            if self.frames is not None:
+                self.frames.close()
+            raise
         try:
             start = [config.carriage_start_um] * 2
             self.stepper: PtyDevice[StepperBoard] = PtyDevice(
@@ -152,6 +178,8 @@ class SimNode:
             )
         except BaseException:
             self.dxl.close()
+            if self.frames is not None:
+                self.frames.close()
             raise
         self._servos = [self.dxl.device.servo(i) for i in config.dynamixel_ids]
         self.steps = 0
@@ -162,6 +190,7 @@ class SimNode:
         self._stats_steps = 0
         self._stats_sim = 0.0
         self._stats_wall = 0.0
+        self._stats_frames = 0
         log.info(
             "sim up: airway %s, seed %d, bus %s, stepper %s, %d substeps of %.1f ms",
             config.airway,
@@ -190,8 +219,18 @@ class SimNode:
             self._stats_next = began + self.config.stats_period_s
             self._stats_wall = began
         substeps = self._substeps_due(now_mono_ns)
+        # The devices' locks only while registers are copied, not during the physics: the
+        # pty threads keep answering the drivers (from the last step's present values, as a
+        # servo's control table does while its motor turns), so a long step never delays
+        # a reply past the driver's packet timeout.
+        coupling = self.coupling
         with self.dxl.lock, self.stepper.lock:
-            self.coupling.step(self._servos, self.stepper.device, substeps)
+            coupling.servos_in(self._servos)
+            coupling.axes_in(self.stepper.device)
+        self.world.step(substeps)
+        with self.dxl.lock, self.stepper.lock:
+            coupling.servos_out(self._servos)
+            coupling.axes_out(self.stepper.device)
         self.steps += 1
         self._publish()
         done = time.monotonic()
@@ -225,19 +264,45 @@ class SimNode:
             self._backbone.send(points_m=points)
             self._tip.send(position_m=points[-1].copy(), velocity_m_s=tip.velocity_m_s)
         if self._truth_due.due(t):
-            self._truth.send(**world.truth().message_fields())
+            truth = world.truth(include_et=True)
+            self._truth.send(**truth.message_fields())
+            et = truth.et_contacts
+            if et is not None:
+                self._contacts.send(
+                    **contact_fields(
+                        truth.contacts,
+                        et,
+                        world.contacts("mouthpiece"),
+                        world.et_contacts("mouthpiece"),
+                    )
+                )
+        if self.frames is None:
+            return
+        state: RenderState | None = None
         for camera, schedule in self._camera_due.items():
-            if schedule.due(t) and camera not in self._pending:
-                self._pending.append(camera)
-        if self._pending:  # at most one render per step
-            self._send_frame(self._pending.pop(0))
+            if schedule.due(t):
+                state = state or world.render_state()
+                stamp = (self._clock.now_ns(), self._clock.monotonic_ns())
+                self.frames.submit(_VIEW[camera], state, stamp)
 
-    def _send_frame(self, camera: CameraId) -> None:
+    def _send_frame(
+        self,
+        view: Camera,
+        rgb: np.ndarray,
+        depth: np.ndarray,
+        state: RenderState,
+        stamp: tuple[int, int] | None,
+    ) -> None:
+        """On the render thread: the endoscope's image, JPEG, published stamped with the
+        instant it shows (the clocks when the loop took the snapshot)."""
         c = self.config
-        view: Camera = "tip" if camera is CameraId.FOB else "mouthpiece"
-        rgb, _ = self.world.render(view, c.camera_width_px, c.camera_height_px)
+        camera = CameraId.FOB if view == "tip" else CameraId.MOUTHPIECE
         if camera is CameraId.FOB:
             rgb = endoscope_image(rgb, self._image_rng)
+        publisher = self._cameras[camera]
+        header = publisher.header()
+        if stamp is not None:
+            header = header.model_copy(update={"stamp_ns": stamp[0], "mono_ns": stamp[1]})
         fields: dict[str, Any] = {
             "camera": camera,
             "encoding": ImageEncoding.JPEG,
@@ -245,19 +310,26 @@ class SimNode:
             "height_px": c.camera_height_px,
             "data": encode_jpeg(rgb, c.jpeg_quality),
         }
-        self._cameras[camera].send(**fields)
+        publisher.publish(ImageFrame(header=header, **fields))
 
     def _log_stats(self, now: float) -> None:
         wall = now - self._stats_wall
         steps = self.steps - self._stats_steps
         sim = self.world.time_s - self._stats_sim
+        frames = self.frames.stats if self.frames is not None else None
+        rendered = frames.frames - self._stats_frames if frames is not None else 0
         log.info(
-            "loop %.1f Hz, real-time factor %.2f (%.2f overall), mean step %.1f ms",
+            "loop %.1f Hz, real-time factor %.2f (%.2f overall), mean step %.1f ms; "
+            "render %.1f fps, %.1f ms a frame, %d dropped",
             steps / wall,
             sim / wall,
             self.realtime_factor,
             1e3 * self.step_time_s / max(1, self.steps),
+            rendered / wall,
+            1e3 * frames.mean_frame_s if frames is not None else 0.0,
+            frames.dropped if frames is not None else 0,
         )
+        self._stats_frames = frames.frames if frames is not None else 0
         self._stats_wall, self._stats_steps, self._stats_sim = now, self.steps, self.world.time_s
         self._stats_next = now + self.config.stats_period_s
 
@@ -266,6 +338,8 @@ class SimNode:
             "sim stopping after %d steps: real-time factor %.2f", self.steps, self.realtime_factor
         )
         try:
+            if self.frames is not None:
+                self.frames.close()
             self.stepper.close()
             self.dxl.close()
         finally:

@@ -39,16 +39,22 @@ class Station:
 
 
 def stations(world: SimWorld) -> list[Station]:
+    """The snapshot's poses; an imported airway without a right bronchus has no station 5."""
     g = world.geometry
     spec = g.spec
-    bend_end = spec.oral_length_m + spec.bend_radius_m * math.radians(spec.bend_angle_deg)
-    return [
+    if g.imported is None:
+        bend_end = spec.oral_length_m + spec.bend_radius_m * math.radians(spec.bend_angle_deg)
+    else:
+        bend_end = g.imported.channel_exit_s_m  # the mouthpiece's exit, as in the parametric
+    out = [
         Station("1_oropharynx", "main", bend_end + 0.004),
         Station("2_glottis", "main", g.glottis_s_m - 0.010),
         Station("3_mid_trachea", "main", 0.5 * (g.trachea_start_s_m + g.carina_s_m)),
         Station("4_above_carina_2cm", "main", g.carina_s_m - 0.02),
-        Station("5_right_bronchus", "right_bronchus", 0.012),
     ]
+    if g.has_branch("right_bronchus"):
+        out.append(Station("5_right_bronchus", "right_bronchus", 0.012))
+    return out
 
 
 def colourise_depth(depth_m: np.ndarray, near_m: float = 0.0, far_m: float = 0.08) -> np.ndarray:

@@ -16,8 +16,11 @@ rig's devices take, its outputs what they report:
   (sheath and eyelets) is set from the last cable tension: constant + 15 % capstan share;
 - outputs: the backbone, tip pose and velocity, the ET tip, contacts of the FOB with the
   airway (walls, cords, epiglottis) or with the mouthpiece (count, total and largest normal
-  force, by ``mj_contactForce``), ground truth from :meth:`AirwayGeometry.locate`, and
-  offscreen RGB + metric depth from the tip, mouthpiece and overview cameras and a cut-away.
+  force, by ``mj_contactForce``), the ET tube's wall contacts (it is kinematic: overlap by
+  ``mj_geomDistance`` times a soft-wall stiffness, :meth:`SimWorld.et_contacts`), ground
+  truth from :meth:`AirwayGeometry.locate`, and offscreen RGB + metric depth from the tip,
+  mouthpiece and overview cameras and a cut-away - here (:meth:`SimWorld.render`) or from a
+  snapshot on another thread (:meth:`SimWorld.render_state`, :class:`OffscreenView`).
 
 No wall clock: time is ``steps * timestep``. All randomness (the rig's tendon slack and
 friction spread) comes from a numpy Generator seeded at construction, so a seed gives the
@@ -31,10 +34,13 @@ before importing to use another backend).
 
 from __future__ import annotations
 
+import copy
 import functools
 import math
 import os
+from collections.abc import Mapping
 from dataclasses import dataclass
+from types import MappingProxyType
 from typing import Literal
 
 import numpy as np
@@ -185,10 +191,19 @@ class SimWorld:
         self._mouthpiece_geoms = frozenset(
             g for g, n in enumerate(names) if n.startswith("mouthpiece_")
         )
-        self._et_mocap = np.array(
-            [m.body_mocapid[name(m, obj.mjOBJ_BODY, n)] for n in self.document.et_segment_names],
+        et_bodies = [name(m, obj.mjOBJ_BODY, n) for n in self.document.et_segment_names]
+        self._et_mocap = np.array([m.body_mocapid[b] for b in et_bodies], dtype=np.int64)
+        # The ET tube is kinematic (mocap, no collision in the physics): its wall contacts are
+        # measured on demand, geom by geom (et_contacts), against these static geoms.
+        self._et_geoms = np.array(
+            [next(g for g in range(m.ngeom) if int(m.geom_bodyid[g]) == b) for b in et_bodies],
             dtype=np.int64,
         )
+        collides = {g for g in range(m.ngeom) if m.geom_contype[g] or m.geom_conaffinity[g]}
+        self._static_sets = {
+            "airway": np.array(sorted(self._airway_geoms & collides), dtype=np.int64),
+            "mouthpiece": np.array(sorted(self._mouthpiece_geoms & collides), dtype=np.int64),
+        }
         # The rig's spread: each cable's slack and sheath friction differ a little.
         spread = self.rng.uniform(-1.0, 1.0, size=(N_TENDONS, 2))
         self.tendon_slack_m = self.fob.tendon_slack_m * (1.0 + 0.3 * spread[:, 0])
@@ -207,6 +222,7 @@ class SimWorld:
         self.et_home_gap_m = 0.02
         self._renderer: _Renderer | None = None
         self.reset()
+        self._static_xpos = {k: self.data.geom_xpos[v].copy() for k, v in self._static_sets.items()}
 
     def reset(self) -> None:
         """Back to the state at construction (the same rig: its seeded spread stays)."""
@@ -408,6 +424,40 @@ class SimWorld:
             largest = max(largest, normal)
         return ContactSummary(count=count, total_normal_n=total, max_normal_n=largest)
 
+    def et_contacts(self, against: Literal["airway", "mouthpiece"] = "airway") -> ContactSummary:
+        """Contacts of the ET tube with the airway (walls, cords, epiglottis) or with the
+        mouthpiece channel now: count (segment-wall pairs that overlap) and normal forces (N).
+
+        The tube is kinematic - it rides on the FOB, driven by its lead screw - so MuJoCo's
+        solver gives it no contact forces; the overlap of each tube segment (its outer
+        surface, OD ``et_outer_diameter_m``) with each wall geom comes from
+        ``mj_geomDistance``, and the force is what the soft wall (``et_wall_stiffness_n_m``)
+        pushes back with at that depth. Nothing of it acts on the physics."""
+        m, d = self.model, self.data
+        self._place_et_segments()
+        stiffness = self.fob.et_wall_stiffness_n_m
+        walls = self._static_sets[against]
+        centres = self._static_xpos[against]
+        reach = m.geom_rbound[walls]
+        count, total, largest = 0, 0.0, 0.0
+        quat_mat = np.zeros(9)
+        positions = d.mocap_pos[self._et_mocap]
+        gap = np.linalg.norm(centres[None, :, :] - positions[:, None, :], axis=2)
+        near = gap < reach[None, :] + m.geom_rbound[self._et_geoms][:, None]
+        for j in np.flatnonzero(near.any(axis=1)):
+            body, geom = int(self._et_mocap[j]), int(self._et_geoms[j])
+            mujoco.mju_quat2Mat(quat_mat, d.mocap_quat[body])
+            d.geom_xpos[geom] = d.mocap_pos[body]  # the segment's geom sits at its body origin
+            d.geom_xmat[geom] = quat_mat
+            for wall in walls[near[j]]:
+                distance = mujoco.mj_geomDistance(m, d, geom, int(wall), 0.0, None)
+                if distance < 0.0:
+                    force = stiffness * -distance
+                    count += 1
+                    total += force
+                    largest = max(largest, force)
+        return ContactSummary(count=count, total_normal_n=total, max_normal_n=largest)
+
     def locate(self, point_m: np.ndarray) -> AirwayLocation:
         return self.geometry.locate(point_m)
 
@@ -415,7 +465,9 @@ class SimWorld:
         g = self.geometry
         return self.zones.classify(location, g.carina_s_m - g.trachea_start_s_m)
 
-    def truth(self) -> GroundTruth:
+    def truth(self, include_et: bool = False) -> GroundTruth:
+        """Ground truth now; with ``include_et`` also the ET tube's wall contacts (measured
+        on demand, about a millisecond: off by default for lockstep loops)."""
         tip = self.data.site_xpos[self._tip_site].copy()
         where = self.geometry.locate(tip)
         et_tip = self.et_tip_position_m()
@@ -429,6 +481,7 @@ class SimWorld:
             et_location=et_where,
             contacts=self.contacts(),
             carina_m=self.geometry.carina_m.copy(),
+            et_contacts=self.et_contacts() if include_et else None,
         )
 
     # ------------------------------------------------------------------ pictures
@@ -508,6 +561,18 @@ class SimWorld:
         self._place_et_segments()
         return self._renderer.render(self.data, camera, width, height)
 
+    def render_state(self) -> RenderState:
+        """What a picture of the rig now needs, copied: for rendering elsewhere (another
+        thread, an :class:`OffscreenView`) while the physics goes on."""
+        self._place_et_segments()
+        d = self.data
+        return RenderState(
+            time_s=self.time_s,
+            qpos=d.qpos.copy(),
+            mocap_pos=d.mocap_pos.copy(),
+            mocap_quat=d.mocap_quat.copy(),
+        )
+
     def _place_et_segments(self) -> None:
         """Move the ET tube's drawn segments (mocap bodies) onto the FOB behind the ET tip."""
         seg = self.fob.et_segment_length_m
@@ -526,7 +591,7 @@ class SimWorld:
         norms = np.linalg.norm(axes, axis=1, keepdims=True)
         axes = np.where(norms > 1e-9, axes / np.maximum(norms, 1e-12), forward)
         self.data.mocap_pos[self._et_mocap] = mid
-        self.data.mocap_quat[self._et_mocap] = np.array([_quat_z_to(a) for a in axes])
+        self.data.mocap_quat[self._et_mocap] = _quats_z_to(axes)
 
     def close(self) -> None:
         if self._renderer is not None:
@@ -620,6 +685,16 @@ def _bezier(a: np.ndarray, control: np.ndarray, b: np.ndarray, step_m: float = 0
     return out
 
 
+def _quats_z_to(directions: np.ndarray) -> np.ndarray:
+    """Unit quaternions (w, x, y, z) turning +z onto each unit row of ``directions``."""
+    c = directions[:, 2]
+    # z x d = (-d_y, d_x, 0)
+    q = np.stack([1.0 + c, -directions[:, 1], directions[:, 0], np.zeros_like(c)], axis=1)
+    q[c < -0.999999] = (0.0, 1.0, 0.0, 0.0)
+    out: np.ndarray = q / np.linalg.norm(q, axis=1, keepdims=True)
+    return out
+
+
 def _quat_z_to(direction: np.ndarray) -> np.ndarray:
     """Unit quaternion (w, x, y, z) turning +z onto ``direction``."""
     z = np.array([0.0, 0.0, 1.0])
@@ -630,6 +705,45 @@ def _quat_z_to(direction: np.ndarray) -> np.ndarray:
     q = np.array([1.0 + c, v[0], v[1], v[2]])
     out: np.ndarray = q / np.linalg.norm(q)
     return out
+
+
+@dataclass(frozen=True)
+class RenderState:
+    """The rig's pose at one instant, enough to render it (:meth:`SimWorld.render_state`)."""
+
+    time_s: float
+    qpos: np.ndarray
+    mocap_pos: np.ndarray
+    mocap_quat: np.ndarray
+
+
+class OffscreenView:
+    """Renders :class:`RenderState` snapshots of a world with its own copy of the model and
+    data, so it can live on another thread than the physics. The GL context belongs to the
+    thread that creates the view: create, render and close it on that one thread."""
+
+    def __init__(self, model: mujoco.MjModel) -> None:
+        self.model = copy.copy(model)  # lights are switched per camera: not the physics' model
+        self.data = mujoco.MjData(self.model)
+        self._renderer = _Renderer(self.model)
+
+    def render(
+        self, state: RenderState, camera: Camera = "tip", width: int = 256, height: int = 256
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """RGB (uint8, H x W x 3) and depth (float32 metres), as :meth:`SimWorld.render`."""
+        m, d = self.model, self.data
+        d.qpos[:] = state.qpos
+        d.mocap_pos[:] = state.mocap_pos
+        d.mocap_quat[:] = state.mocap_quat
+        # positions, cameras and lights, cable paths: what the scene draws
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        mujoco.mj_camlight(m, d)
+        mujoco.mj_tendon(m, d)
+        return self._renderer.render(d, camera, width, height)
+
+    def close(self) -> None:
+        self._renderer.close()
 
 
 class _Renderer:
@@ -717,7 +831,37 @@ class CentrelineAutopilot:
     where the tip is, turns the pointing error (in the tip camera frame) into a tendon
     current by PI control, and drives one tendon of each antagonist pair: the agonist gets
     ``pretension_a`` plus the command, the antagonist pays out at ``payout_a``.
+
+    It steers only; the caller drives the insertion, at :meth:`insertion_speed_m_s` if it
+    takes the pilot's advice (slower through the laryngeal inlet with ``approach_speed_m_s``).
+    :meth:`for_airway` picks settings that suit the airway: the defaults get through the
+    standard airway at 3 cm/s; in the constrained one (a 115° bend of 22 mm radius, the
+    mouthpiece's exit 6-8 mm behind the centreline, the tongue in the view) they let the tip
+    drop behind the larynx into the oesophagus (a misplacement, as it happens clinically), so
+    there it steers harder and advises 1.5 cm/s from the mouthpiece's exit to 1 cm past the
+    trachea's start: the tip then passes the glottis into the trachea. Further down the
+    stiff shaft (Pebax 7233) forced round that tight bend stalls the carriage near its
+    force limit (see docs/sim.md).
     """
+
+    #: Settings :meth:`for_airway` uses for the constrained variant (tuned by insertion runs).
+    CONSTRAINED_SETTINGS: Mapping[str, float] = MappingProxyType(
+        {"kp_a_rad": 0.1, "ki_a_rad_s": 0.1, "limit_a": 0.2, "approach_speed_m_s": 0.015}
+    )
+    #: The approach window around the laryngeal inlet, m before the mouthpiece's exit and
+    #: past the trachea's start.
+    APPROACH_BEFORE_M = 0.01
+    APPROACH_AFTER_M = 0.01
+
+    @classmethod
+    def for_airway(cls, world: SimWorld, **overrides: float) -> CentrelineAutopilot:
+        """A pilot with settings suited to ``world``'s airway (the defaults but for the
+        constrained variant), ``overrides`` on top."""
+        settings: dict[str, float] = {}
+        if world.spec.variant == "constrained":
+            settings.update(cls.CONSTRAINED_SETTINGS)
+        settings.update(overrides)
+        return cls(world, **settings)
 
     def __init__(
         self,
@@ -729,8 +873,10 @@ class CentrelineAutopilot:
         pretension_a: float = 0.02,
         payout_a: float = 0.05,
         limit_a: float = 0.1,
+        approach_speed_m_s: float | None = None,
     ) -> None:
         self.world = world
+        self.approach_speed_m_s = approach_speed_m_s
         self.lookahead_m = lookahead_m
         self.kp_a_rad = kp_a_rad
         self.ki_a_rad_s = ki_a_rad_s
@@ -743,6 +889,19 @@ class CentrelineAutopilot:
         self._channel_exit_s = world.geometry.locate(exit_point).s_m
         for i in range(N_TENDONS):
             world.set_torque_enabled(i, True)
+
+    def insertion_speed_m_s(self, nominal_m_s: float) -> float:
+        """The insertion speed the pilot advises: ``approach_speed_m_s`` (when set) while the
+        tip is in the approach window round the laryngeal inlet, else ``nominal_m_s``."""
+        if self.approach_speed_m_s is None:
+            return nominal_m_s
+        g = self.world.geometry
+        where = g.locate(self.world.tip_state().position_m)
+        low = self._channel_exit_s - self.APPROACH_BEFORE_M
+        high = g.trachea_start_s_m + self.APPROACH_AFTER_M
+        if where.path == "main" and low < where.s_m < high:
+            return min(nominal_m_s, self.approach_speed_m_s)
+        return nominal_m_s
 
     def update(self, dt_s: float) -> np.ndarray:
         """Set the tendon currents; the pointing error (up, right) in rad."""

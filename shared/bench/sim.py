@@ -9,6 +9,12 @@ while it moves in and out by 5 mm and weaves left and right. Figures: the real-t
 Rendering: the tip camera, RGB and metric depth in one pass at 256 x 256 with EGL on the
 CPU (Mesa), frames per second (goal >= 30).
 
+The service's loop: as fast as it goes, a step as the sim service takes it (10 substeps, the
+shape sample, the truth with both contact sets) with the FOB camera due at 15 Hz of sim
+time, its frames rendered inline (as the service did before) or handed to the render thread
+(:mod:`bris.services.sim.render_thread`, as it does now): the highest loop rate each allows
+(the service needs 50 Hz) and the frames rendered per second of wall time.
+
 ``--json`` prints exactly one JSON object (keys ``realtime_factor`` and ``render_fps`` among
 them); progress goes to stderr. The CPU-time figures say what the machine could do if it
 were not shared.
@@ -25,7 +31,9 @@ import time
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from bris.services.sim.airway import load_spec
-from bris.services.sim.world import CentrelineAutopilot, SimWorld
+from bris.services.sim.render_thread import RenderWorker
+from bris.services.sim.sensors import ShapeSensor, endoscope_image
+from bris.services.sim.world import CentrelineAutopilot, RenderState, SimWorld
 
 DEFAULT_SECONDS = 8.0
 RENDER_SIZE_PX = 256
@@ -33,6 +41,52 @@ APPROACH_LIMIT_S = 30.0  # simulated
 INSERT_M_S = 0.03
 HOLD_STROKE_M = 0.005  # in and out by this much while measuring, at 0.25 Hz
 CONTROL_STEPS = 10  # the autopilot and the contact readout run at 50 Hz on the 2 ms physics
+SERVICE_CAMERA_HZ = 15.0  # the sim service's default FOB camera rate
+
+
+def _service_loop(world: SimWorld, seconds: float, threaded: bool) -> tuple[float, float]:
+    """(loop steps per wall second, frames per wall second) of the service's step."""
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    shape = ShapeSensor(np.random.default_rng(1))
+    frames = [0]
+
+    def sink(
+        camera: str, rgb: np.ndarray, depth: np.ndarray, state: RenderState, stamp: object
+    ) -> None:
+        endoscope_image(rgb, rng)
+        frames[0] += 1
+
+    worker = (
+        RenderWorker(world, sink, width_px=RENDER_SIZE_PX, height_px=RENDER_SIZE_PX)
+        if threaded
+        else None
+    )
+    if worker is None:
+        world.render("tip", RENDER_SIZE_PX, RENDER_SIZE_PX)  # the context, as the service did
+    steps, next_frame_s = 0, world.time_s
+    start = time.perf_counter()
+    try:
+        while time.perf_counter() - start < seconds:
+            world.step(CONTROL_STEPS)
+            shape.sample(world.backbone_m(), world.time_s)
+            world.truth(include_et=True)
+            world.contacts("mouthpiece")
+            if world.time_s >= next_frame_s:
+                next_frame_s += 1.0 / SERVICE_CAMERA_HZ
+                if worker is not None:
+                    worker.submit("tip", world.render_state())
+                else:
+                    rgb, _ = world.render("tip", RENDER_SIZE_PX, RENDER_SIZE_PX)
+                    endoscope_image(rgb, rng)
+                    frames[0] += 1
+            steps += 1
+        wall = time.perf_counter() - start
+    finally:
+        if worker is not None:
+            worker.close()
+    return steps / wall, frames[0] / wall
 
 
 def _progress(text: str) -> None:
@@ -88,6 +142,11 @@ def run(seconds: float) -> dict[str, float | int | str]:
         frames += 1
     render_wall = time.perf_counter() - start_wall
     render_cpu = time.process_time() - start_cpu
+
+    loop_s = min(3.0, max(1.0, 0.4 * seconds))
+    _progress(f"the service's step, camera inline then on the render thread, {loop_s:.0f} s each")
+    inline_hz, inline_fps = _service_loop(world, loop_s, threaded=False)
+    threaded_hz, threaded_fps = _service_loop(world, loop_s, threaded=True)
     world.close()
     return {
         "realtime_factor": round(sim_s / wall_s, 3),
@@ -109,6 +168,12 @@ def run(seconds: float) -> dict[str, float | int | str]:
         "render_size_px": RENDER_SIZE_PX,
         "frames": frames,
         "mujoco_gl": os.environ.get("MUJOCO_GL", ""),
+        "service_loop_hz_inline_render": round(inline_hz, 1),
+        "service_fps_inline_render": round(inline_fps, 1),
+        "service_loop_hz_render_thread": round(threaded_hz, 1),
+        "service_fps_render_thread": round(threaded_fps, 1),
+        "cpu_count": os.cpu_count() or 0,
+        "load_average_1min": round(os.getloadavg()[0], 2),
     }
 
 

@@ -29,7 +29,9 @@ from bris.shared.bus import Publisher, QueueReader
 from bris.shared.launch import Launcher
 from tests.bus_wait import wait_until as _wait_until
 
-pytestmark = [pytest.mark.service, pytest.mark.timeout(90)]
+pytestmark = [pytest.mark.service, pytest.mark.timeout(240)]
+#: Startup of the three processes (imports, Zenoh, the sim's model and renderer) under load.
+STARTUP_S = 120.0
 
 FOB = m.AxisId.FOB_INSERTION
 PULL_NM = 0.10  # on tendon 0 ("up"): 0.077 A, 28 Goal Current units
@@ -93,6 +95,13 @@ class Latest:
 
 @pytest.fixture
 def stack(launcher: Launcher, tmp_path: Path) -> Iterator[Launcher]:
+    """The sim and both drivers, started together.
+
+    Under load each process takes seconds to import and open Zenoh (the sim also builds and
+    compiles its model and warms up its renderer), so they start at once rather than one
+    after another; the drivers find the sim's ports whenever they appear (they retry with
+    back-off, as they would a device plugged in late). Every wait is on a condition, with a
+    deadline far beyond a loaded machine's startup."""
     dxl, stepper = tmp_path / "dev" / "dxl", tmp_path / "dev" / "stepper"
     launcher.start(
         "sim",
@@ -104,8 +113,6 @@ def stack(launcher: Launcher, tmp_path: Path) -> Iterator[Launcher]:
             "stats_period_s=2",
         ],
     )
-    launcher.wait_alive(["sim"], timeout_s=30.0)
-    assert dxl.is_symlink() and stepper.is_symlink()
     launcher.start(
         "tendon-driver",
         [
@@ -125,7 +132,8 @@ def stack(launcher: Launcher, tmp_path: Path) -> Iterator[Launcher]:
             "reconnect_max_s=0.4",
         ],
     )
-    launcher.wait_alive(["tendon-driver", "linear-driver"], timeout_s=60.0)
+    launcher.wait_alive(["sim", "tendon-driver", "linear-driver"], timeout_s=STARTUP_S)
+    assert dxl.is_symlink() and stepper.is_symlink()
     yield launcher
     for name in ("tendon-driver", "linear-driver", "sim"):
         assert launcher.stop(name) == 0, f"{name} did not stop cleanly"
@@ -139,6 +147,7 @@ def test_drivers_run_the_simulated_rig_over_the_wire(stack: Launcher, tmp_path: 
     backbone = Latest(bus.queue(Topics.BACKBONE, maxlen=100_000))
     truth = Latest(bus.queue(Topics.SIM_TRUTH, maxlen=100_000))
     frames = Latest(bus.queue(Topics.CAMERA_FOB, maxlen=1000))
+    contacts = Latest(bus.queue(Topics.SIM_CONTACTS, maxlen=100_000))
     tendon_cmd = Repeater(bus.publisher(Topics.TENDON_APPROVED), 0.02)
     linear_cmd = Repeater(bus.publisher(Topics.LINEAR_APPROVED), 0.05)
     # The FOB's straight start pose: which way is "up" (tendon 0) at the tip.
@@ -148,17 +157,22 @@ def test_drivers_run_the_simulated_rig_over_the_wire(stack: Launcher, tmp_path: 
         wait_until(
             lambda: (s := tendon.last()) is not None and s.connected and s.torque_enabled,
             "the tendon driver connected to the sim's bus, torque on",
-            20.0,
+            60.0,
         )
         wait_until(
             lambda: (s := linear.last()) is not None and s.connected,
             "the linear driver connected to the sim's board",
-            20.0,
+            60.0,
         )
         wait_until(lambda: len(backbone.all()) >= 5 and truth.last() is not None, "sensors")
         wait_until(lambda: frames.last() is not None, "an FOB camera frame")
         frame = frames.last()
         assert frame.data.startswith(b"\xff\xd8") and frame.width_px == 256
+        # rendered off the loop, stamped with the instant it shows: not after it arrived
+        assert frame.header.mono_ns is not None and frame.header.mono_ns <= time.monotonic_ns()
+        wait_until(lambda: contacts.last() is not None, "the FOB's and ET tube's contacts")
+        # the tube waits 2 cm behind the FOB tip, outside the mouth: no wall touches it
+        assert contacts.last().et_count == 0
 
         # --- tendon 0 pulled: the servo winds in at the commanded current, the tip bends up
         base_points = np.mean([b.points_m for b in backbone.all()[-5:]], axis=0)

@@ -211,3 +211,67 @@ def test_snapshot_writes_the_pictures(tmp_path: Path) -> None:
     assert "4_above_carina_2cm_tip_depth.png" in pictures
     assert all((tmp_path / name).stat().st_size > 1000 for name in pictures)
     assert main(str(tmp_path / "missing.json"), tmp_path) == 2
+
+
+def test_et_tube_contacts_are_counted_and_forced_without_touching_the_physics(
+    world: SimWorld,
+) -> None:
+    world.reset()
+    g = world.geometry
+    world.place_along_airway(g.carina_s_m - 0.03, et_behind_tip_m=0.25)  # tube in the mouth
+    assert world.et_contacts().count == 0
+    truth = world.truth()
+    assert truth.et_contacts is None  # measured on request only
+    # railroaded through the glottis: the tube (OD 11 mm) meets the cords and walls
+    world.place_along_airway(g.carina_s_m - 0.03, et_behind_tip_m=0.02)
+    contacts = world.et_contacts()
+    assert contacts.count > 0
+    assert 0.0 < contacts.max_normal_n <= contacts.total_normal_n
+    # the force is the soft wall's push-back at the overlap: below its stiffness x radius
+    assert contacts.max_normal_n < world.fob.et_wall_stiffness_n_m * 0.0055
+    truth = world.truth(include_et=True)
+    assert truth.et_contacts == contacts
+    assert truth.contacts == world.contacts()  # the FOB's stay what they were
+
+    from bris.schemas.messages import SimContacts
+    from bris.services.sim.sensors import contact_fields
+
+    message = SimContacts.model_validate(
+        {
+            "header": {"source": "sim", "seq": 0, "stamp_ns": 0},
+            **contact_fields(truth.contacts, contacts),
+        }
+    )
+    assert message.et_count == contacts.count
+
+    # asking for the tube's contacts leaves the trajectory as it was
+    def run(ask: bool) -> np.ndarray:
+        world.reset()
+        world.set_insertion_velocity(0.04)
+        world.set_et_velocity(0.04)
+        for _ in range(40):
+            world.step(10)
+            if ask:
+                world.et_contacts()
+                world.truth(include_et=True)
+        return world.data.qpos.copy()
+
+    assert np.array_equal(run(False), run(True))
+
+
+def test_autopilot_for_the_standard_airway_keeps_the_defaults(world: SimWorld) -> None:
+    world.reset()
+    pilot = CentrelineAutopilot.for_airway(world)
+    default = CentrelineAutopilot(world)
+    assert (pilot.kp_a_rad, pilot.ki_a_rad_s, pilot.limit_a, pilot.lookahead_m) == (
+        default.kp_a_rad,
+        default.ki_a_rad_s,
+        default.limit_a,
+        default.lookahead_m,
+    )
+    assert pilot.approach_speed_m_s is None
+    assert pilot.insertion_speed_m_s(0.03) == 0.03
+    slow = CentrelineAutopilot.for_airway(world, approach_speed_m_s=0.01)
+    assert slow.insertion_speed_m_s(0.03) == 0.03  # the tip is outside the mouth
+    world.place_along_airway(world.geometry.glottis_s_m - 0.005)
+    assert slow.insertion_speed_m_s(0.03) == 0.01  # at the laryngeal inlet
