@@ -294,8 +294,10 @@ def builtin_spec(name: str) -> AirwaySpec:
             mouth_opening_m=0.027,
             oral_radius_m=0.013,
             tongue_intrusion_m=0.008,
-            bend_radius_m=0.022,
-            bend_angle_deg=115.0,
+            # Sharper than standard (0.030 m, 95°); at 0.022 m / 115° the simulated FOB's
+            # stiff shaft buckles in the pharynx before its tip reaches Zone II.
+            bend_radius_m=0.025,
+            bend_angle_deg=108.0,
             pharynx_radius_m=0.012,
             epiglottis_tilt_deg=60.0,
         )

@@ -411,23 +411,37 @@ class DynamixelIO:
         self._sync_read("sync read status", self._status)
         self._sync_read("sync read present", self._present)
         out: list[ServoReading] = []
-        for servo_id in self.ids:
-            status, present = self._status, self._present
-            out.append(
-                ServoReading(
-                    torque_enabled=status.getData(servo_id, *Address.TORQUE_ENABLE) == 1,
-                    hardware_error=int(status.getData(servo_id, *Address.HARDWARE_ERROR_STATUS)),
-                    current_units=signed(present.getData(servo_id, *Address.PRESENT_CURRENT), 2),
-                    velocity_units=signed(present.getData(servo_id, *Address.PRESENT_VELOCITY), 4),
-                    position_ticks=signed(present.getData(servo_id, *Address.PRESENT_POSITION), 4),
+        status, present = self._status, self._present
+        try:
+            for servo_id in self.ids:
+                out.append(
+                    ServoReading(
+                        torque_enabled=status.getData(servo_id, *Address.TORQUE_ENABLE) == 1,
+                        hardware_error=int(
+                            status.getData(servo_id, *Address.HARDWARE_ERROR_STATUS)
+                        ),
+                        current_units=signed(
+                            present.getData(servo_id, *Address.PRESENT_CURRENT), 2
+                        ),
+                        velocity_units=signed(
+                            present.getData(servo_id, *Address.PRESENT_VELOCITY), 4
+                        ),
+                        position_ticks=signed(
+                            present.getData(servo_id, *Address.PRESENT_POSITION), 4
+                        ),
+                    )
                 )
-            )
+        except IndexError:  # a cut-short reply: the SDK indexes past the data it got
+            raise CommError("sync read state (incomplete reply)", sdk.COMM_RX_CORRUPT) from None
         return tuple(out)
 
     def read_watchdogs(self) -> tuple[int, ...]:
         """Bus Watchdog of every servo (0xFF: it fired)."""
         self._sync_read("sync read watchdog", self._watchdog)
-        return tuple(int(self._watchdog.getData(i, *Address.BUS_WATCHDOG)) for i in self.ids)
+        try:
+            return tuple(int(self._watchdog.getData(i, *Address.BUS_WATCHDOG)) for i in self.ids)
+        except IndexError:  # a cut-short reply, as in read_state
+            raise CommError("sync read watchdog (incomplete reply)", sdk.COMM_RX_CORRUPT) from None
 
     def best_effort_slack(self, torque_off: bool = False) -> None:
         """Goal Current 0 to every servo (and torque off), ignoring every failure: the last

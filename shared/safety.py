@@ -1,0 +1,136 @@
+"""Small pure safety primitives: a latched e-stop and a per-stream freshness tracker.
+
+Shared by the supervisor and, later, the drivers. No bus, no clock, no threads: times are
+nanoseconds passed in (monotonic for receive times and deadlines, wall clock for stamps).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass
+class EStopLatch:
+    """Engaged by any ``engage``; released only by an explicit ``reset`` (never by time)."""
+
+    latched: bool = False
+    reason: str = ""
+    operator: str = ""
+    engagements: int = 0
+
+    def engage(self, reason: str, operator: str) -> bool:
+        """Latch; True when this changed the state (a repeat keeps the first reason)."""
+        if self.latched:
+            return False
+        self.latched, self.reason, self.operator = True, reason, operator
+        self.engagements += 1
+        return True
+
+    def reset(self, operator: str) -> bool:
+        """Release; True when this changed the state."""
+        if not self.latched:
+            return False
+        self.latched, self.reason, self.operator = False, "", operator
+        return True
+
+    def apply(self, engaged: bool, reason: str, operator: str) -> bool:
+        """An EStop message: engaged=True latches, engaged=False asks for the reset."""
+        return self.engage(reason, operator) if engaged else self.reset(operator)
+
+
+class Arrival:
+    """What one observed sample was, for a stream's bookkeeping."""
+
+    ACCEPTED = "accepted"
+    DUPLICATE = "duplicate"  # seq not above the last, stamp not newer: a repeat or a replay
+    RESTART = "restart"  # seq back to 0, or lower with a newer stamp: restarted; accepted
+    TOO_OLD = "too_old"  # stamped longer ago than max_age: delayed or replayed, not fresh
+
+
+@dataclass
+class StreamTracker:
+    """Freshness of one stream from header seq + stamp and the receive time.
+
+    Liveliness proves a process is connected, not that its loop runs; this proves the
+    stream moves: a sample counts only if its sequence number rose (a stuck publisher
+    repeating itself is stale; a lower seq with a newer stamp is a restart) and its stamp
+    is recent (``max_age_ns``: a delayed or
+    replayed sample is stale); the stream is fresh while the newest such sample was
+    received within ``deadline_ns``. Gaps in seq are counted (lost samples).
+    """
+
+    name: str
+    deadline_ns: int
+    max_age_ns: int | None = None
+    last_seq: int | None = None
+    last_recv_ns: int | None = None
+    last_stamp_ns: int | None = None
+    accepted: int = 0
+    gaps: int = 0
+    lost: int = 0
+    duplicates: int = 0
+    too_old: int = 0
+    restarts: int = 0
+    _source: str | None = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.deadline_ns <= 0:
+            raise ValueError(f"stream {self.name}: deadline must be positive")
+        if self.max_age_ns is not None and self.max_age_ns <= 0:
+            raise ValueError(f"stream {self.name}: max age must be positive")
+
+    def observe(
+        self, seq: int, stamp_ns: int, recv_mono_ns: int, recv_wall_ns: int, source: str = ""
+    ) -> str:
+        """One sample's header; returns an :class:`Arrival` value."""
+        if self.max_age_ns is not None and recv_wall_ns - stamp_ns > self.max_age_ns:
+            self.too_old += 1
+            return Arrival.TOO_OLD
+        kind = Arrival.ACCEPTED
+        if self.last_seq is not None and source == self._source:
+            if seq <= self.last_seq:
+                # A restarted publisher counts from 0 again with fresh stamps (its first
+                # samples may be lost); a repeat or a replay carries an old stamp.
+                last_stamp = self.last_stamp_ns or 0
+                if seq != 0 and stamp_ns <= last_stamp:
+                    self.duplicates += 1
+                    return Arrival.DUPLICATE
+                self.restarts += 1
+                kind = Arrival.RESTART
+            elif seq > self.last_seq + 1:
+                self.gaps += 1
+                self.lost += seq - self.last_seq - 1
+        self._source = source
+        self.last_seq, self.last_stamp_ns, self.last_recv_ns = seq, stamp_ns, recv_mono_ns
+        self.accepted += 1
+        return kind
+
+    def age_ns(self, now_mono_ns: int) -> int | None:
+        return None if self.last_recv_ns is None else now_mono_ns - self.last_recv_ns
+
+    def fresh(self, now_mono_ns: int) -> bool:
+        age = self.age_ns(now_mono_ns)
+        return age is not None and age <= self.deadline_ns
+
+    def state(self, now_mono_ns: int) -> str:
+        """``fresh``, ``stale`` or ``missing`` (never seen)."""
+        if self.last_recv_ns is None:
+            return "missing"
+        return "fresh" if self.fresh(now_mono_ns) else "stale"
+
+
+@dataclass
+class Presence:
+    """Liveliness of the expected services: armed once all were present at the same time."""
+
+    expected: frozenset[str]
+    alive: set[str] = field(default_factory=set)
+    armed_once: bool = False
+
+    def update(self, service: str, alive: bool) -> None:
+        (self.alive.add if alive else self.alive.discard)(service)
+        if not self.missing():
+            self.armed_once = True
+
+    def missing(self) -> tuple[str, ...]:
+        return tuple(sorted(self.expected - self.alive))

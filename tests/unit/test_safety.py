@@ -1,0 +1,99 @@
+"""The shared safety primitives: e-stop latch, stream freshness from seq + stamp, presence."""
+
+from __future__ import annotations
+
+import pytest
+
+from bris.shared.safety import Arrival, EStopLatch, Presence, StreamTracker
+
+MS = 1_000_000
+
+
+def test_estop_latches_until_an_explicit_reset() -> None:
+    latch = EStopLatch()
+    assert latch.apply(True, "pedal", "b") is True
+    assert latch.latched and latch.reason == "pedal"
+    assert latch.apply(True, "again", "a") is False  # a repeat keeps the first reason
+    assert latch.reason == "pedal" and latch.engagements == 1
+    assert latch.apply(False, "reset", "b") is True
+    assert not latch.latched
+    assert latch.reset("b") is False
+
+
+def tracker(**kwargs: int) -> StreamTracker:
+    return StreamTracker("backbone", deadline_ns=100 * MS, max_age_ns=500 * MS, **kwargs)
+
+
+def test_fresh_within_the_deadline_of_the_last_accepted_sample() -> None:
+    t = tracker()
+    assert t.state(0) == "missing" and not t.fresh(0)
+    assert t.observe(0, 1_000, 10 * MS, 1_000) == Arrival.ACCEPTED
+    assert t.fresh(110 * MS)
+    assert not t.fresh(111 * MS)
+    assert t.state(111 * MS) == "stale"
+
+
+@pytest.mark.parametrize(
+    ("seqs", "expected", "counts"),
+    [
+        ((0, 1, 2), [Arrival.ACCEPTED] * 3, {"gaps": 0, "duplicates": 0}),
+        ((0, 3), [Arrival.ACCEPTED] * 2, {"gaps": 1, "lost": 2}),
+        ((5, 5), [Arrival.ACCEPTED, Arrival.DUPLICATE], {"duplicates": 1}),
+        ((5, 4), [Arrival.ACCEPTED, Arrival.DUPLICATE], {"duplicates": 1}),
+        ((5, 0), [Arrival.ACCEPTED, Arrival.RESTART], {"restarts": 1}),
+    ],
+)
+def test_sequence_numbers(
+    seqs: tuple[int, ...], expected: list[str], counts: dict[str, int]
+) -> None:
+    t = tracker()
+    got = [t.observe(s, 1_000, i * MS, 1_000) for i, s in enumerate(seqs)]  # one stamp
+    assert got == expected
+    for name, value in counts.items():
+        assert getattr(t, name) == value
+
+
+def test_a_restart_whose_first_samples_were_lost_is_a_restart() -> None:
+    t = tracker()
+    t.observe(300, 1_000, 0, 1_000)
+    assert t.observe(2, 2_000, MS, 2_000) == Arrival.RESTART  # lower seq, newer stamp
+    assert t.observe(3, 3_000, 2 * MS, 3_000) == Arrival.ACCEPTED
+    assert t.observe(1, 500, 3 * MS, 3_000) == Arrival.DUPLICATE  # old stamp: a replay
+
+
+def test_a_repeating_publisher_goes_stale() -> None:
+    """A stuck loop re-sending the same seq does not keep the stream fresh."""
+    t = tracker()
+    t.observe(7, 0, 0, 0)
+    for i in range(1, 20):
+        assert t.observe(7, 0, i * 10 * MS, 0) == Arrival.DUPLICATE
+    assert not t.fresh(190 * MS)
+
+
+def test_an_old_stamp_is_not_fresh() -> None:
+    t = tracker()
+    assert t.observe(0, stamp_ns=0, recv_mono_ns=0, recv_wall_ns=600 * MS) == Arrival.TOO_OLD
+    assert t.state(0) == "missing" and t.too_old == 1
+
+
+def test_a_new_source_restarts_the_sequence() -> None:
+    t = tracker()
+    t.observe(50, 0, 0, 0, source="a")
+    assert t.observe(0, 0, MS, 0, source="b") == Arrival.ACCEPTED
+
+
+def test_bad_deadlines_are_refused() -> None:
+    with pytest.raises(ValueError, match="deadline"):
+        StreamTracker("x", 0)
+    with pytest.raises(ValueError, match="max age"):
+        StreamTracker("x", 1, max_age_ns=0)
+
+
+def test_presence_arms_once_all_were_there_together() -> None:
+    p = Presence(frozenset({"a", "b"}))
+    p.update("a", True)
+    assert p.missing() == ("b",) and not p.armed_once
+    p.update("b", True)
+    assert p.armed_once and p.missing() == ()
+    p.update("a", False)
+    assert p.armed_once and p.missing() == ("a",)

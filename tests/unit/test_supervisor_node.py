@@ -1,0 +1,51 @@
+"""The supervisor's shell in lockstep: memory bus, manual clock (as the trials run it)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from bris.schemas import messages as m
+from bris.schemas.topics import Topics
+from bris.services.supervisor.service import DEFINITION, SupervisorConfig
+from bris.shared.bus import Bus, MemoryNetwork, MemoryTransport
+from bris.shared.clock import ManualClock
+from bris.shared.service import ServiceHost
+
+
+def test_lockstep_ticks_gate_requests_without_waiting_on_real_time() -> None:
+    clock = ManualClock()
+    network = MemoryNetwork(clock)
+
+    def bus(source: str) -> Bus:
+        return Bus(MemoryTransport(network), rig="rig1", source=source, clock=clock)
+
+    config = SupervisorConfig.model_validate(
+        {"policy": {"expected_services": ["teleop"], "steering": "baseline"}}
+    )
+    host = ServiceHost(DEFINITION, config, bus("supervisor"), clock)
+    teleop, observer = bus("teleop"), bus("observer")
+    approved = observer.queue(Topics.ARM_VELOCITY_APPROVED, maxlen=10)
+    decisions = observer.queue(Topics.DECISION, maxlen=10)
+    states = observer.queue(Topics.SAFETY_STATE, maxlen=10)
+    request = teleop.publisher(Topics.ARM_VELOCITY_REQUEST)
+
+    def send(speed: float) -> None:
+        request.send(
+            linear_velocity_m_s=np.array([speed, 0.0, 0.0]), angular_velocity_rad_s=np.zeros(3)
+        )
+
+    send(0.01)
+    host.tick()
+    assert decisions.pop() is not None and approved.pop() is None  # disarmed: refused
+    first = states.pop()
+    assert first is not None and first.level is m.SafetyLevel.DISARMED
+    teleop.declare_alive("teleop")
+    clock.advance(0.02)
+    send(0.2)
+    host.tick()
+    out = approved.pop()
+    assert out is not None and np.allclose(out.linear_velocity_m_s, [0.05, 0.0, 0.0])
+    decision = decisions.pop()
+    assert decision is not None and decision.verdict is m.Verdict.CLAMPED
+    assert host.node._serve is False  # type: ignore[attr-defined]  # no real-time waits
+    host.close()
