@@ -6,6 +6,28 @@ Only argparse at import time: ``bris --help`` imports every commands module.
 from __future__ import annotations
 
 import argparse
+import importlib
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+
+def _call(target: str, **kwargs: Any) -> int:
+    module_name, _, function_name = target.partition(":")
+    function: Callable[..., int] = getattr(importlib.import_module(module_name), function_name)
+    return function(**kwargs)
+
+
+def _seeds(text: str) -> list[int]:
+    try:
+        seeds = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"seeds must be integers separated by commas: {text!r}"
+        ) from None
+    if not seeds:
+        raise argparse.ArgumentTypeError("no seeds given")
+    return seeds
 
 
 def add_commands(
@@ -13,3 +35,74 @@ def add_commands(
     bench_sub: argparse._SubParsersAction[argparse.ArgumentParser],
 ) -> None:
     """Add this package's subcommands to ``bris`` (``sub``) and ``bris bench`` (``bench_sub``)."""
+    perception = sub.add_parser(
+        "perception",
+        help="depth perception: evaluate against the simulator, re-train the CPU default",
+        description="Monocular depth on the FOB video: tip-to-carina distance, zone, cue.",
+    )
+    actions = perception.add_subparsers(dest="perception_command", metavar="ACTION", required=True)
+    ev = actions.add_parser(
+        "eval",
+        help="carina-distance error, zone accuracy, lumen error, fps over simulated insertions",
+        description="Render insertions through each airway (several seeds) and score a "
+        "backend against the simulator's ground truth.",
+    )
+    ev.add_argument(
+        "--airway",
+        action="append",
+        required=True,
+        help="standard, constrained or a spec file (repeatable)",
+    )
+    ev.add_argument(
+        "--backend", default="tiny", help="tiny, depth-anything-small, depth-anything-base, oracle"
+    )
+    ev.add_argument(
+        "--seeds", type=_seeds, default=[0, 1, 2], help="comma-separated (default 0,1,2)"
+    )
+    ev.add_argument("--cache", type=Path, default=None, help="keep rendered frames here (reused)")
+    ev.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    ev.set_defaults(
+        handler=lambda a: _call(
+            "bris.services.perception.evaluate:main",
+            airways=a.airway,
+            backend=a.backend,
+            seeds=a.seeds,
+            cache=a.cache,
+            as_json=a.json,
+        )
+    )
+    train = actions.add_parser(
+        "train",
+        help="re-train the CPU default's network on simulator renders (a few minutes)",
+        description="Render training frames from the development airways (seeds 1000+) and "
+        "train the tiny depth network; writes the package's weights unless --out is given.",
+    )
+    train.add_argument("--frames", type=int, default=640, help="frames to render (default 640)")
+    train.add_argument("--seeds", type=int, default=8, help="seeds per airway (default 8)")
+    train.add_argument("--epochs", type=int, default=10, help="epochs (default 10)")
+    train.add_argument("--out", type=Path, default=None, help="weights file to write")
+    train.add_argument("--data", type=Path, default=None, help="npz of frames: reuse or save")
+    train.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    train.set_defaults(
+        handler=lambda a: _call(
+            "bris.services.perception.train:main",
+            frames=a.frames,
+            seeds=a.seeds,
+            epochs=a.epochs,
+            out=a.out,
+            data=a.data,
+            as_json=a.json,
+        )
+    )
+    bench = bench_sub.add_parser(
+        "perception",
+        help="perception frames/s and latency per backend, 256 and 518 px",
+        description="Benchmark: the per-frame pipeline for each backend available here.",
+    )
+    bench.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    bench.add_argument("--seconds", type=float, default=None, help="seconds per size and backend")
+    bench.set_defaults(
+        handler=lambda a: _call(
+            "bris.services.perception.bench:main", as_json=a.json, seconds=a.seconds
+        )
+    )

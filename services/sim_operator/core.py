@@ -14,7 +14,9 @@ waypoints. Human-like:
 - **noise**: stick noise and a tremor on every axis; the hat is a 3×3 switch, so steering is
   bang-bang with a deadband on the lumen vector, and a seeded chance of a late release;
 - **corrections**: a Withdraw cue (or its own estimate inside 1 cm of the carina) pulls the
-  FOB back until the cue clears — each start counts as a corrective withdrawal;
+  FOB back until the cue clears; a lost view (no lumen to aim at, or no reliable guidance)
+  backs it off slowly, steering the way the lumen last was, until it shows again — each
+  start of either counts as a corrective withdrawal;
 - it asks for the next phase only when the phase's goal is met and the supervisor lists it
   in ``allowed_next``.
 
@@ -53,6 +55,7 @@ class OperatorProfile(BaseModel):
     approach_stick: float = Field(default=0.3, gt=0.0, le=1.0, description="near the target")
     slow_down_m: float = Field(default=0.03, gt=0.0, description="beyond the target: slow down")
     withdraw_stick: float = Field(default=0.4, gt=0.0, le=1.0)
+    lost_view_stick: float = Field(default=0.25, gt=0.0, le=1.0, description="backing off")
     throttle: float = Field(default=0.8, ge=0.0, le=1.0)
     target_distance_m: float = Field(default=0.02, gt=0.0, description="FOB tip above carina")
     target_tolerance_m: float = Field(default=0.004, gt=0.0)
@@ -62,7 +65,7 @@ class OperatorProfile(BaseModel):
     fine_alignment_stick: float = Field(default=0.15, ge=0.0, le=1.0)
     withdrawn_m: float = Field(default=0.005, ge=0.0, description="FOB out: insertion below")
     press_s: float = Field(default=0.2, gt=0.0, le=2.0, description="a button is held this long")
-    face_button: int = Field(default=2, ge=0, lt=32)
+    approach_button: int = Field(default=2, ge=0, lt=32)
     home_button: int = Field(default=1, ge=0, lt=32)
     buttons: int = Field(default=12, ge=1, le=32, description="the stick's button count")
 
@@ -135,6 +138,8 @@ class SimulatedOperator:
     _press_until_s: float = -1.0
     _requested: Phase | None = None
     _hat: Hat = (0, 0)
+    _last_steer: Hat = (0, 0)
+    _lost: bool = False
     _delay_s: float = 0.0
 
     def __post_init__(self) -> None:
@@ -172,7 +177,7 @@ class SimulatedOperator:
         if phase is Phase.IDLE:
             done = True
         elif phase in (Phase.APPROACH, Phase.ARM_RETRACTION):
-            button = p.face_button if phase is Phase.APPROACH else p.home_button
+            button = p.approach_button if phase is Phase.APPROACH else p.home_button
             if self._pressed is None:
                 self._pressed, self._press_until_s = button, now_s + p.press_s
             # arrived: the move it asked for has ended (give the arm a moment to start)
@@ -228,10 +233,22 @@ class SimulatedOperator:
         self._hat = hat
         if self._withdrawing:
             self._on_target_since_s = None
+            self._lost = False
             return -p.withdraw_stick, hat, False, started
+        if seen.misalignment_px is None or seen.cue is Cue.NONE:
+            # The view is lost (a wall, fogging): back off slowly, still steering the way the
+            # lumen was, until it shows again. Each episode is a corrective withdrawal.
+            began = not self._lost
+            self._lost = True
+            self._on_target_since_s = None
+            return -p.lost_view_stick, self._last_steer, False, began
+        self._lost = False
+        if hat != (0, 0):
+            self._last_steer = hat
         if distance is None:
-            # Nothing to judge by: creep forward only while guidance says Advance.
-            forward = p.approach_stick if seen.cue is Cue.ADVANCE else 0.0
+            # No distance to judge by (the carina not in view yet): go on while guidance
+            # says Advance.
+            forward = p.advance_stick if seen.cue is Cue.ADVANCE else 0.0
             return forward, hat, False, False
         error = distance - p.target_distance_m
         on_target = abs(error) <= p.target_tolerance_m and seen.cue is not Cue.ADVANCE

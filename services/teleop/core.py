@@ -102,7 +102,8 @@ class Mapping(BaseModel):
     retract_button: int | None = Field(default=0, ge=0, lt=32)
     retract_speed_m_s: float = Field(default=0.005, gt=0.0, le=0.05)
     waypoint_buttons: dict[int, str] = Field(
-        default_factory=lambda: {1: "home", 2: "face"}, description="button → waypoint name"
+        default_factory=lambda: {1: "home", 2: "approach"},
+        description="button → waypoint name (the arm driver's)",
     )
     mode_button: int | None = Field(default=None, ge=0, lt=32)
     stale_after_s: float = Field(default=0.1, gt=0.0, le=2.0, description="input deadline")

@@ -53,7 +53,9 @@ def add_commands(
     experiment.add_argument("--unguided", type=int, default=None, help="default trials/3")
     experiment.add_argument("--seed", type=int, default=0)
     experiment.add_argument("--jobs", type=int, default=None, help="worker processes")
-    experiment.add_argument("--backend", default="default", help="perception backend")
+    experiment.add_argument(
+        "--backend", default=None, help="perception backend (default: the service's)"
+    )
     experiment.add_argument(
         "--out", type=Path, default=None, help="write trials.json, report.md and plots here"
     )

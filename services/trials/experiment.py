@@ -50,7 +50,7 @@ class Protocol:
     baseline: int
     unguided: int
     seed: int = 0
-    perception_backend: str = "default"
+    perception_backend: str | None = None
 
     def specs(self) -> list[TrialSpec]:
         out: list[TrialSpec] = []
@@ -74,7 +74,7 @@ class Protocol:
         return out
 
 
-def paper_protocol(seed: int = 0, perception_backend: str = "default") -> Protocol:
+def paper_protocol(seed: int = 0, perception_backend: str | None = None) -> Protocol:
     return Protocol(("standard", "constrained"), 24, 8, 8, seed, perception_backend)
 
 
@@ -184,7 +184,7 @@ def main(
     jobs: int | None,
     out_dir: Path | None,
     as_json: bool,
-    perception_backend: str,
+    perception_backend: str | None,
     paper: bool = False,
 ) -> int:
     from bris.services.sim.airway import AirwaySpecError, load_spec

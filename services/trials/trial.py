@@ -47,7 +47,7 @@ class TrialSpec:
     airway: str
     seed: int
     condition: Condition = "guided"
-    perception_backend: str = "default"
+    perception_backend: str | None = None  # None: the service's default
     max_sim_s: float = 240.0
     fob_camera_hz: float = 10.0
     target_m: float = 0.02
@@ -87,7 +87,13 @@ def trial_services(spec: TrialSpec, airway: str) -> list[tuple[str, str | None, 
             ],
         ),
         ("arm-driver", None, []),
-        ("perception", None, [assignment("backend", spec.perception_backend)]),
+        (
+            "perception",
+            None,
+            []
+            if spec.perception_backend is None
+            else [assignment("backend", spec.perception_backend)],
+        ),
         (
             "supervisor",
             None,

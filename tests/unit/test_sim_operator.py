@@ -35,6 +35,8 @@ class Run:
 
 
 def allowing(phase: Phase, **fields: Any) -> Percept:
+    if phase is Phase.NAVIGATION:
+        fields.setdefault("misalignment_px", (0.0, 0.0))  # the lumen in view, centred
     nxt = NEXT.get(phase)
     return Percept(phase=phase, allowed_next=(nxt,) if nxt else (), **fields)
 
@@ -77,9 +79,9 @@ def test_it_asks_for_the_next_phase_only_when_allowed() -> None:
     assert requests(run.hold(allowing(Phase.IDLE), 0.5)) == [Phase.APPROACH]  # once
 
 
-def test_approach_presses_the_face_button_and_waits_for_the_arm() -> None:
-    run = Run(reaction_time_s=0.0, face_button=2, press_s=0.2)
-    moving = allowing(Phase.APPROACH, arm_moving=True, arm_waypoint="face")
+def test_approach_presses_the_approach_button_and_waits_for_the_arm() -> None:
+    run = Run(reaction_time_s=0.0, approach_button=2, press_s=0.2)
+    moving = allowing(Phase.APPROACH, arm_moving=True, arm_waypoint="approach")
     out = run.hold(moving, 3.0)
     pressed = [a.buttons[2] for a in out]
     assert pressed[:19] == [True] * 19 and not any(pressed[21:])
@@ -115,11 +117,21 @@ def test_a_withdraw_cue_is_one_corrective_withdrawal_until_cleared() -> None:
     assert run.op.corrective_withdrawals == 2
 
 
-def test_without_a_distance_it_creeps_only_on_advance() -> None:
+def test_without_a_distance_it_advances_only_on_advance() -> None:
     run = Run(reaction_time_s=0.0)
-    assert run.hold(allowing(Phase.NAVIGATION, cue=Cue.ADVANCE), 0.1)[-1].axes[1] > 0
+    assert run.hold(allowing(Phase.NAVIGATION, cue=Cue.ADVANCE), 0.1)[-1].axes[1] > 0.5
     assert run.hold(allowing(Phase.NAVIGATION, cue=Cue.MAINTAIN), 0.1)[-1].axes[1] == 0.0
     assert run.hold(allowing(Phase.NAVIGATION), 0.1)[-1].axes[1] == 0.0
+
+
+def test_a_lost_view_backs_off_steering_the_way_the_lumen_was() -> None:
+    run = Run(reaction_time_s=0.0, lost_view_stick=0.25)
+    run.hold(allowing(Phase.NAVIGATION, cue=Cue.ADVANCE, misalignment_px=(0.0, -40.0)), 0.1)
+    lost = run.hold(allowing(Phase.NAVIGATION, cue=Cue.NONE, misalignment_px=None), 0.5)
+    assert all(a.axes[1] == -0.25 and a.hat == (0, 1) for a in lost)
+    assert sum(a.withdrawal_started for a in lost) == 1
+    back = run.hold(allowing(Phase.NAVIGATION, cue=Cue.ADVANCE), 0.1)
+    assert back[-1].axes[1] > 0 and run.op.corrective_withdrawals == 1
 
 
 def test_railroading_advances_until_the_tube_shows_then_withdraws_the_fob() -> None:

@@ -1,0 +1,597 @@
+"""Perception's pure core: a depth map (and the insertion odometry) in, an assessment out.
+
+No bus, no clock, no threads. The steps, each a function or a small class tested on its own:
+
+1. :func:`check_frame` - decode the JPEG and judge it: corrupt, a size that does not match
+   its header or is too small, black, saturated or flat frames are *bad* (quality 0): the
+   assessment says zone unknown, cue none, confidence 0.
+2. a depth backend (:mod:`~bris.services.perception.backends`) gives a depth map: relative
+   (arbitrary scale, which may change from frame to frame) or, for the oracle, metric.
+3. :func:`lumen_centre` - the lumen centre ``C_lumen``: the weighted centroid of the deepest
+   few percent of the *smoothed* depth inside the field stop (never one noisy pixel), and the
+   misalignment ``v = C_lumen - C_cam`` in image pixels, **x to the right, y down**, with
+   ``C_cam`` the principal point (the image centre unless calibrated): v = (+20, 0) means the
+   lumen is 20 px right of centre, steer right; (0, -20) means steer up.
+4. :func:`find_carina` - the carina: two deep openings (the main bronchi) with a nearer ridge
+   between them; the ridge depth, and a confidence from the openings' depth contrast over
+   the ridge and their size.
+5. scale: the carina's depth is divided by the depth of a ring of tracheal wall at a fixed
+   field angle in the same frame (:func:`ring_depth`), which cancels any per-frame scale of
+   a relative backend; ``u = carina depth / ring depth`` is dimensionless. In a tube of
+   radius R the ring's depth is ``kappa = R / tan(angle)``, one constant per patient, so
+   ``D = kappa * u``. :class:`CarinaTracker` recovers ``kappa`` from the insertion axis'
+   odometry over the advance: the carina does not move, so its position in insertion
+   coordinates ``S = s + kappa * u`` is the same for every frame; a weighted least-squares fit
+   of (kappa, S) over the frames (a prior on kappa from the nominal tracheal diameter until
+   the FOB has travelled ``min_travel_m``) gives the distance ``D = S - s`` by dead reckoning,
+   also where the carina is out of view (inside a bronchus).
+6. :class:`ZoneClassifier` - zone from the distance with the configured thresholds and
+   hysteresis: a move toward the carina (I → II → III) happens at the threshold (never
+   late), a move back needs ``hysteresis_m`` beyond it, and Zone III is left only when the
+   carina is seen (or dead-reckoned) beyond it again - so the zone does not flicker and
+   a bronchus, where the carina is behind the tip, stays Zone III.
+7. :func:`cue_for` - the cue table (Zone I Advance, II Maintain Position, III Withdraw,
+   unknown none); confidence below ``min_advance_confidence`` never yields Advance.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from bris.schemas.messages import Cue, ImageEncoding, ImageFrame, Zone
+from bris.services.perception.backends import DepthMap, field_stop_mask
+
+#: Depth maps are analysed at this size (square): the ridge stays a few pixels wide at 5 cm.
+WORK_PX = 128
+
+
+class _Params(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+
+class FrameCheck(_Params):
+    """What makes a frame unusable."""
+
+    min_size_px: int = Field(default=64, ge=8, le=4096)
+    black_below: float = Field(default=12.0, ge=0.0, le=255.0, description="mean luma, 0-255")
+    saturated_above: float = Field(
+        default=0.4, gt=0.0, le=1.0, description="fraction of pixels at 250+"
+    )
+    flat_below: float = Field(default=2.0, ge=0.0, le=255.0, description="luma std, 0-255")
+
+
+class ZoneParams(_Params):
+    """Zone thresholds (tip-to-carina distance) and the hysteresis that stops flicker."""
+
+    zone3_below_m: float = Field(default=0.010, gt=0.0, le=0.05)
+    zone2_below_m: float = Field(default=0.050, gt=0.0, le=0.2)
+    #: Zone III is entered this much early: a safety bias (a true Zone III frame is never
+    #: called Zone II because of a small estimation error).
+    zone3_margin_m: float = Field(default=0.0015, ge=0.0, le=0.01)
+    hysteresis_m: float = Field(default=0.002, ge=0.0, le=0.02)
+
+    @model_validator(mode="after")
+    def _ordered(self) -> ZoneParams:
+        if self.zone3_below_m + self.zone3_margin_m >= self.zone2_below_m:
+            raise ValueError("zone3_below_m + zone3_margin_m must be below zone2_below_m")
+        return self
+
+
+class CarinaParams(_Params):
+    """Carina detection on the smoothed depth map."""
+
+    deep_fraction: float = Field(default=0.6, gt=0.0, lt=1.0, description="of the 99th pct")
+    min_area: float = Field(default=0.002, gt=0.0, lt=0.5, description="fraction of the stop")
+    min_contrast: float = Field(default=0.12, gt=0.0, lt=1.0)
+    full_contrast: float = Field(default=0.45, gt=0.0, le=1.0)
+
+
+class ScaleParams(_Params):
+    """Metric scale from the wall ring and the insertion odometry."""
+
+    ring_inner: float = Field(default=0.60, gt=0.0, lt=1.0, description="of the half-diagonal")
+    ring_outer: float = Field(default=0.76, gt=0.0, le=1.0)
+    #: The ring's depth in a nominal trachea (18 mm diameter) on axis: the prior on kappa.
+    ring_depth_prior_m: float = Field(default=0.0080, gt=0.0, le=0.1)
+    #: Relative spread of kappa across patients (tracheal diameter 13-22 mm).
+    ring_depth_prior_sd: float = Field(default=0.15, gt=0.0, le=1.0)
+    min_travel_m: float = Field(default=0.010, ge=0.0, le=0.1)
+    #: Frames farther back than this along the insertion count less (exponential).
+    memory_m: float = Field(default=0.06, gt=0.0, le=1.0)
+    #: Only frames whose carina estimate is nearer than this feed the fit (far ones are noisy).
+    fit_below_m: float = Field(default=0.07, gt=0.0, le=0.5)
+    max_samples: int = Field(default=400, ge=10, le=10_000)
+    #: One frame's carina-position error, m: weighs the prior against the frames.
+    measurement_sd_m: float = Field(default=0.0015, gt=0.0, le=0.1)
+    #: ... plus this fraction of the distance (a relative depth's error grows with it).
+    relative_sd: float = Field(default=0.08, ge=0.0, le=1.0)
+
+    @model_validator(mode="after")
+    def _ring(self) -> ScaleParams:
+        if self.ring_inner >= self.ring_outer:
+            raise ValueError("ring_inner must be below ring_outer")
+        return self
+
+
+class PerceptionParams(_Params):
+    frame: FrameCheck = Field(default_factory=FrameCheck)
+    zones: ZoneParams = Field(default_factory=ZoneParams)
+    carina: CarinaParams = Field(default_factory=CarinaParams)
+    scale: ScaleParams = Field(default_factory=ScaleParams)
+    field_stop: float = Field(default=0.80, gt=0.1, le=1.5, description="of the half-diagonal")
+    #: Principal point offset from the image centre (x right, y down), px; camera calibration.
+    principal_offset_px: tuple[float, float] = (0.0, 0.0)
+    lumen_top_fraction: float = Field(default=0.03, gt=0.0, lt=0.5)
+    lumen_blur: float = Field(default=0.04, gt=0.0, lt=0.5, description="sigma, of the width")
+    min_advance_confidence: float = Field(default=0.5, ge=0.0, le=1.0)
+    cue_table: dict[Zone, Cue] = Field(
+        default_factory=lambda: {
+            Zone.I: Cue.ADVANCE,
+            Zone.II: Cue.MAINTAIN,
+            Zone.III: Cue.WITHDRAW,
+            Zone.UNKNOWN: Cue.NONE,
+        }
+    )
+
+    @model_validator(mode="after")
+    def _table(self) -> PerceptionParams:
+        missing = set(Zone) - set(self.cue_table)
+        if missing:
+            raise ValueError(f"cue_table lacks {sorted(z.value for z in missing)}")
+        if self.cue_table[Zone.UNKNOWN] is Cue.ADVANCE:
+            raise ValueError("cue_table: an unknown zone can never mean Advance")
+        return self
+
+
+# --- 1. frames ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class FrameVerdict:
+    rgb: np.ndarray | None  # uint8 H x W x 3 when usable
+    problem: str | None  # None, or what is wrong with it
+
+
+def check_frame(frame: ImageFrame, params: FrameCheck, field_stop: float = 0.80) -> FrameVerdict:
+    """Decode ``frame`` and say whether it can be used (and why not)."""
+    flag = cv2.IMREAD_COLOR
+    decoded = cv2.imdecode(np.frombuffer(frame.data, np.uint8), flag)
+    if decoded is None or decoded.ndim != 3:
+        return FrameVerdict(None, f"corrupt {frame.encoding.value}")
+    height, width = decoded.shape[:2]
+    if (width, height) != (frame.width_px, frame.height_px):
+        return FrameVerdict(
+            None,
+            f"size {width}x{height} differs from the header's {frame.width_px}x{frame.height_px}",
+        )
+    if min(width, height) < params.min_size_px:
+        return FrameVerdict(None, f"size {width}x{height} below {params.min_size_px} px")
+    rgb = np.ascontiguousarray(decoded[..., ::-1])
+    problem = image_problem(rgb, params, field_stop)
+    return FrameVerdict(rgb if problem is None else None, problem)
+
+
+def image_problem(rgb: np.ndarray, params: FrameCheck, field_stop: float = 0.80) -> str | None:
+    """Black, saturated or flat (no structure): None if the image looks usable."""
+    if max(rgb.shape[:2]) > WORK_PX:  # the statistics need no more pixels than this
+        rgb = cv2.resize(rgb, (WORK_PX, WORK_PX), interpolation=cv2.INTER_AREA)
+    mask = field_stop_mask(rgb.shape[0], rgb.shape[1], field_stop)
+    luma = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)[mask].astype(np.float32)
+    if luma.size == 0:
+        return "empty field stop"
+    if float(luma.mean()) < params.black_below:
+        return "black"
+    if float(np.mean(rgb[mask].max(axis=1) >= 250)) > params.saturated_above:
+        return "saturated"
+    if float(luma.std()) < params.flat_below:
+        return "flat"
+    return None
+
+
+def frame_fields(
+    encoding: ImageEncoding, data: bytes, width: int, height: int
+) -> dict[str, object]:
+    return {
+        "encoding": encoding,
+        "data": data,
+        "width_px": width,
+        "height_px": height,
+    }
+
+
+# --- 2-4. depth analysis --------------------------------------------------------------------
+
+
+def work_depth(depth: np.ndarray) -> np.ndarray:
+    """The depth map at :data:`WORK_PX` square (area-averaged), float32, finite."""
+    d: np.ndarray = np.nan_to_num(
+        np.asarray(depth, dtype=np.float32), nan=0.0, posinf=0.0, neginf=0.0
+    )
+    if d.shape != (WORK_PX, WORK_PX):
+        d = np.asarray(cv2.resize(d, (WORK_PX, WORK_PX), interpolation=cv2.INTER_AREA))
+    out: np.ndarray = np.maximum(d, 0.0)
+    return out
+
+
+def smooth(depth: np.ndarray, sigma_fraction: float) -> np.ndarray:
+    """A 3x3 median (isolated outliers, hot pixels, go) then a Gaussian of ``sigma_fraction``
+    of the width."""
+    sigma = max(0.5, sigma_fraction * depth.shape[1])
+    despeckled = cv2.medianBlur(np.ascontiguousarray(depth, dtype=np.float32), 3)
+    out: np.ndarray = cv2.GaussianBlur(despeckled, (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
+    return out
+
+
+@dataclass(frozen=True)
+class Lumen:
+    centre_px: tuple[float, float]  # in the frame's pixels, x right, y down
+    misalignment_px: tuple[float, float]  # v = C_lumen - C_cam
+    spread_px: float  # RMS radius of the deep region: how sharply defined the lumen is
+
+
+def lumen_centre(
+    depth: np.ndarray,
+    frame_size: tuple[int, int],
+    *,
+    top_fraction: float = 0.03,
+    blur: float = 0.04,
+    field_stop: float = 0.80,
+    principal_offset_px: tuple[float, float] = (0.0, 0.0),
+) -> Lumen:
+    """``C_lumen`` (robust maximum-depth point) and ``v = C_lumen - C_cam`` in frame pixels.
+
+    ``depth`` is any size; ``frame_size`` is (width, height) of the frame it belongs to."""
+    d = smooth(work_depth(depth), blur)
+    mask = field_stop_mask(WORK_PX, WORK_PX, field_stop)
+    values = d[mask]
+    threshold = float(np.quantile(values, 1.0 - top_fraction))
+    weight = np.where(mask & (d >= threshold), d - threshold + 1e-6, 0.0)
+    total = float(weight.sum())
+    ys, xs = _pixel_grid()
+    if total <= 0.0:
+        cx_w = cy_w = 0.5 * (WORK_PX - 1)
+        spread = 0.0
+    else:
+        cx_w = float((weight * xs).sum() / total)
+        cy_w = float((weight * ys).sum() / total)
+        spread = math.sqrt(float((weight * ((xs - cx_w) ** 2 + (ys - cy_w) ** 2)).sum() / total))
+    width, height = frame_size
+    sx, sy = width / WORK_PX, height / WORK_PX
+    cx = (cx_w + 0.5) * sx - 0.5
+    cy = (cy_w + 0.5) * sy - 0.5
+    cam_x = 0.5 * (width - 1) + principal_offset_px[0]
+    cam_y = 0.5 * (height - 1) + principal_offset_px[1]
+    return Lumen((cx, cy), (cx - cam_x, cy - cam_y), spread * 0.5 * (sx + sy))
+
+
+@dataclass(frozen=True)
+class CarinaFinding:
+    detected: bool
+    confidence: float  # 0..1
+    ridge_depth: float  # depth units of the map: the carina ridge, or the lumen's end if none
+    ridge_px: tuple[float, float] | None  # in WORK_PX coordinates
+    openings_px: tuple[tuple[float, float], ...]  # the bronchial openings' centroids
+    contrast: float
+
+
+def find_carina(depth: np.ndarray, params: CarinaParams, field_stop: float = 0.80) -> CarinaFinding:
+    """The two bronchial openings (deep regions) and the ridge between them. Thresholds from
+    ``deep_fraction`` of the deepest up: far away the openings merge at a low threshold and
+    separate at a higher one."""
+    raw = work_depth(depth)
+    despeckled = cv2.medianBlur(raw, 3)
+    d = smooth(raw, 0.008)
+    mask = field_stop_mask(WORK_PX, WORK_PX, field_stop)
+    top = float(np.percentile(d[mask], 99.0))
+    if not math.isfinite(top) or top <= 0.0:
+        return CarinaFinding(False, 0.0, 0.0, None, (), 0.0)
+    best: CarinaFinding | None = None
+    for fraction in np.linspace(params.deep_fraction, 0.97, 8):
+        found = _openings(
+            d, despeckled=despeckled, mask=mask, top=top, fraction=float(fraction), params=params
+        )
+        if found is not None and (best is None or found.confidence > best.confidence):
+            best = found
+        if best is not None and best.confidence >= 1.0:
+            break
+    return best or CarinaFinding(False, 0.0, top, None, (), 0.0)
+
+
+def _openings(
+    d: np.ndarray,
+    *,
+    despeckled: np.ndarray,
+    mask: np.ndarray,
+    top: float,
+    fraction: float,
+    params: CarinaParams,
+) -> CarinaFinding | None:
+    deep = ((d > fraction * top) & mask).astype(np.uint8)
+    count, labels, stats, centroids = cv2.connectedComponentsWithStats(deep, connectivity=8)
+    min_pixels = params.min_area * float(mask.sum())
+    regions = [k for k in range(1, count) if stats[k, cv2.CC_STAT_AREA] >= min_pixels]
+    regions.sort(key=lambda k: -int(stats[k, cv2.CC_STAT_AREA]))
+    if len(regions) < 2:
+        return None
+    a, b = regions[:2]
+    pa = (float(centroids[a][0]), float(centroids[a][1]))
+    pb = (float(centroids[b][0]), float(centroids[b][1]))
+    t = np.linspace(0.0, 1.0, 65)
+    xs = np.clip(np.rint(pa[0] + t * (pb[0] - pa[0])).astype(int), 0, WORK_PX - 1)
+    ys = np.clip(np.rint(pa[1] + t * (pb[1] - pa[1])).astype(int), 0, WORK_PX - 1)
+    profile = d[ys, xs]
+    inner = slice(8, 57)  # the ridge lies between the openings, not at their centroids
+    k = int(np.argmin(profile[inner])) + 8
+    # its depth from the despeckled map (the Gaussian would blend in the openings)
+    ridge = min(float(despeckled[ys[k], xs[k]]), float(profile[k]))
+    peak_a = float(d[labels == a].max())
+    peak_b = float(d[labels == b].max())
+    contrast = 1.0 - ridge / max(1e-9, min(peak_a, peak_b))
+    if contrast < params.min_contrast:
+        return None
+    area_a = float(stats[a, cv2.CC_STAT_AREA])
+    area_b = float(stats[b, cv2.CC_STAT_AREA])
+    balance = min(1.0, 4.0 * area_b / max(area_a, 1.0))  # a speck beside a hole is no bronchus
+    span = (contrast - params.min_contrast) / max(1e-9, params.full_contrast - params.min_contrast)
+    confidence = float(np.clip(span, 0.0, 1.0)) * balance
+    if confidence <= 0.0:
+        return None
+    return CarinaFinding(
+        True, confidence, ridge, (float(xs[k]), float(ys[k])), (pa, pb), float(contrast)
+    )
+
+
+def ring_depth(depth: np.ndarray, params: ScaleParams) -> float:
+    """Median depth of the wall ring (``ring_inner``..``ring_outer`` of the half-diagonal)."""
+    d = work_depth(depth)
+    return float(np.median(d[_ring_mask(params.ring_inner, params.ring_outer)]))
+
+
+@functools.lru_cache(maxsize=8)
+def _ring_mask(inner: float, outer: float) -> np.ndarray:
+    y, x = np.mgrid[0:WORK_PX, 0:WORK_PX].astype(np.float64)
+    c = 0.5 * (WORK_PX - 1)
+    r = np.hypot(x - c, y - c) / math.hypot(c, c)
+    ring: np.ndarray = (r >= inner) & (r <= outer)
+    ring.setflags(write=False)
+    return ring
+
+
+@functools.lru_cache(maxsize=1)
+def _pixel_grid() -> tuple[np.ndarray, np.ndarray]:
+    ys, xs = np.mgrid[0:WORK_PX, 0:WORK_PX].astype(np.float64)
+    ys.setflags(write=False)
+    xs.setflags(write=False)
+    return ys, xs
+
+
+# --- 5. scale recovery ----------------------------------------------------------------------
+
+
+@dataclass
+class CarinaTracker:
+    """Fits (kappa, S) in ``S = s + kappa * u`` over the advance (see the module docstring).
+
+    ``s``: insertion odometry (m, + inserts); ``u``: carina depth over ring depth. For a metric
+    backend feed ``u`` in metres and a prior of 1 with a tiny spread."""
+
+    params: ScaleParams
+    prior_kappa: float
+    prior_sd: float
+    samples: list[tuple[float, float, float]] = field(default_factory=list)  # (s, u, weight)
+
+    def add(self, s_m: float, u: float, weight: float) -> None:
+        if weight <= 0.0 or not (math.isfinite(s_m) and math.isfinite(u)):
+            return
+        distance = self.prior_kappa * u
+        if distance > self.params.fit_below_m:
+            return
+        # a relative depth's error grows with the distance: far frames count less
+        sd, rel = self.params.measurement_sd_m, self.params.relative_sd
+        self.samples.append((s_m, u, weight * sd**2 / (sd**2 + (rel * distance) ** 2)))
+        if len(self.samples) > self.params.max_samples:
+            del self.samples[0]
+
+    def reset(self) -> None:
+        self.samples.clear()
+
+    def travel_m(self) -> float:
+        if not self.samples:
+            return 0.0
+        s = [x[0] for x in self.samples]
+        return max(s) - min(s)
+
+    def fit(self, s_now_m: float) -> tuple[float, float] | None:
+        """(kappa, S), or None with no samples. Samples far back along the insertion count
+        less; until the FOB has travelled ``min_travel_m`` kappa is the prior."""
+        if not self.samples:
+            return None
+        arr = np.array(self.samples)
+        s, u, w = arr[:, 0], arr[:, 1], arr[:, 2]
+        w = w * np.exp(-np.abs(s_now_m - s) / self.params.memory_m)
+        if self.travel_m() < self.params.min_travel_m:
+            kappa = self.prior_kappa
+            target = float(np.sum(w * (s + kappa * u)) / max(1e-12, np.sum(w)))
+            return kappa, target
+        # minimise sum w (S - s - kappa u)^2 + lam (kappa - k0)^2
+        lam = (self.params.measurement_sd_m / (self.prior_sd * self.prior_kappa)) ** 2
+        sw, su, suu = np.sum(w), np.sum(w * u), np.sum(w * u * u)
+        ss, ssu = np.sum(w * s), np.sum(w * s * u)
+        # normal equations in (kappa, S)
+        a = np.array([[suu + lam, -su], [-su, sw]])
+        rhs = np.array([-ssu + lam * self.prior_kappa, ss])
+        try:
+            kappa, target = np.linalg.solve(a, rhs)
+        except np.linalg.LinAlgError:
+            return self.prior_kappa, float(np.sum(w * (s + self.prior_kappa * u)) / sw)
+        if not (math.isfinite(kappa) and kappa > 0.0):
+            return self.prior_kappa, float(np.sum(w * (s + self.prior_kappa * u)) / sw)
+        return float(kappa), float(target)
+
+
+# --- 6-7. zones and cues --------------------------------------------------------------------
+
+
+class ZoneClassifier:
+    """Zone from distance with hysteresis (see the module docstring, step 6)."""
+
+    ORDER = (Zone.I, Zone.II, Zone.III)
+
+    def __init__(self, params: ZoneParams) -> None:
+        self.params = params
+        self.zone = Zone.UNKNOWN
+
+    @property
+    def _b3(self) -> float:
+        return self.params.zone3_below_m + self.params.zone3_margin_m
+
+    def raw(self, distance_m: float) -> Zone:
+        if distance_m < self._b3:
+            return Zone.III
+        if distance_m < self.params.zone2_below_m:
+            return Zone.II
+        return Zone.I
+
+    def update(self, distance_m: float | None, carina_seen: bool = True) -> Zone:
+        """The zone for this frame. ``distance_m`` None: unknown (the state is kept, so a
+        bad frame does not reset the hysteresis). ``carina_seen``: whether the distance comes
+        from the carina in view or dead reckoning (not a lone guess)."""
+        if distance_m is None:
+            return Zone.UNKNOWN
+        new = self.raw(distance_m)
+        old = self.zone
+        if old is Zone.UNKNOWN or self.ORDER.index(new) >= self.ORDER.index(old):
+            self.zone = new  # toward the carina: at once
+            return self.zone
+        h = self.params.hysteresis_m
+        if old is Zone.III:
+            if carina_seen and distance_m >= self._b3 + h:
+                self.zone = (
+                    self.raw(distance_m) if distance_m >= self.params.zone2_below_m + h else Zone.II
+                )
+        elif old is Zone.II and distance_m >= self.params.zone2_below_m + h:
+            self.zone = Zone.I
+        return self.zone
+
+
+def cue_for(zone: Zone, confidence: float, params: PerceptionParams) -> Cue:
+    """The cue table; low confidence never yields Advance."""
+    cue = params.cue_table[zone]
+    if cue is Cue.ADVANCE and confidence < params.min_advance_confidence:
+        return Cue.NONE
+    return cue
+
+
+# --- the whole frame ------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Assessment:
+    """An assessment's fields (less header, frame and backend) and what led to it."""
+
+    carina_distance_m: float | None
+    zone: Zone
+    cue: Cue
+    lumen_center_px: tuple[float, float] | None
+    misalignment_px: tuple[float, float] | None
+    confidence: float
+    carina_detected: bool
+    problem: str | None = None  # why a frame was unusable
+    kappa_m: float | None = None
+    frame_distance_m: float | None = None  # from this frame alone (before fusion)
+
+
+class PerceptionCore:
+    """Per frame: depth map (+ odometry) → assessment. Holds the tracker and the zone state."""
+
+    def __init__(self, params: PerceptionParams, metric: bool = False) -> None:
+        self.params = params
+        self.metric = metric
+        scale = params.scale
+        self.tracker = CarinaTracker(
+            scale,
+            prior_kappa=1.0 if metric else scale.ring_depth_prior_m,
+            prior_sd=1e-3 if metric else scale.ring_depth_prior_sd,
+        )
+        self.zones = ZoneClassifier(params.zones)
+        self._last_s: float | None = None
+
+    def bad_frame(self, problem: str) -> Assessment:
+        return Assessment(None, Zone.UNKNOWN, Cue.NONE, None, None, 0.0, False, problem)
+
+    def assess(
+        self, depth: DepthMap, frame_size: tuple[int, int], insertion_m: float | None
+    ) -> Assessment:
+        p = self.params
+        lumen = lumen_centre(
+            depth.depth,
+            frame_size,
+            top_fraction=p.lumen_top_fraction,
+            blur=p.lumen_blur,
+            field_stop=p.field_stop,
+            principal_offset_px=p.principal_offset_px,
+        )
+        carina = find_carina(depth.depth, p.carina, p.field_stop)
+        if self.metric:
+            u = carina.ridge_depth
+        else:
+            ring = ring_depth(depth.depth, p.scale)
+            if not (math.isfinite(ring) and ring > 0.0):
+                return self.bad_frame("no wall ring in the depth map")
+            u = carina.ridge_depth / ring
+        if (
+            insertion_m is not None
+            and self._last_s is not None
+            and insertion_m < self._last_s - 0.05  # re-homed or a new trial: start over
+        ):
+            self.tracker.reset()
+        if insertion_m is not None:
+            self._last_s = insertion_m
+        kappa = self.tracker.prior_kappa
+        frame_distance = kappa * u
+        distance: float | None
+        if carina.detected and insertion_m is not None:
+            self.tracker.add(insertion_m, u, carina.confidence)
+        fit = self.tracker.fit(insertion_m) if insertion_m is not None else None
+        locked = fit is not None and self.tracker.travel_m() >= p.scale.min_travel_m
+        if fit is not None:
+            kappa = fit[0]
+            frame_distance = kappa * u
+        if locked and fit is not None and insertion_m is not None:
+            distance = fit[1] - insertion_m
+            confidence = max(carina.confidence, 0.75)
+            seen = True
+        elif carina.detected:
+            distance = frame_distance
+            confidence = carina.confidence
+            seen = True
+        else:
+            # No carina in view and no fix yet: the lumen's far end says only "beyond the
+            # placement window" (Zone I) when it is deep enough; no distance is reported,
+            # a saturated far field is not a measurement.
+            distance = frame_distance if frame_distance >= p.zones.zone2_below_m else None
+            confidence = 0.6 if distance is not None else 0.0
+            seen = False
+        zone = self.zones.update(distance, carina_seen=seen)
+        if zone is Zone.UNKNOWN:
+            confidence = 0.0
+        if not seen:
+            distance = None
+        reported = None if distance is None else max(0.0, distance)
+        return Assessment(
+            carina_distance_m=reported,
+            zone=zone,
+            cue=cue_for(zone, confidence, p),
+            lumen_center_px=lumen.centre_px,
+            misalignment_px=lumen.misalignment_px,
+            confidence=float(np.clip(confidence, 0.0, 1.0)),
+            carina_detected=carina.detected,
+            kappa_m=None if self.metric else kappa,
+            frame_distance_m=frame_distance,
+        )

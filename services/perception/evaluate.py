@@ -1,0 +1,222 @@
+"""``bris perception eval``: the pipeline against the simulator's ground truth.
+
+For each airway spec (a built-in name, with seeded anatomical variation, or a spec file, used
+exactly as written: airways never seen in development) and each seed, the simulator renders
+frames along insertion (see :mod:`~bris.services.perception.dataset`: tip jitter, exposure,
+noise, JPEG) from 14 cm above the carina (at most 5 mm above the glottis) to inside the right main
+bronchus, every 2 mm. Each sequence runs through a fresh :class:`PerceptionCore` in
+insertion order, with the FOB axis position as the odometry (what ``state/linear`` carries),
+exactly as the service would. Figures:
+
+- carina distance: MAE, SD of the absolute error, in mm, overall / standard / constrained, and
+  the fraction within ±20 mm, over frames in the trachea above the carina (truth 0..100 mm)
+  that get a distance - the core reports one only with the carina measured in view or
+  dead-reckoned from such a fix (``distance_coverage``, and ``..._within_50mm`` for the
+  frames that matter for placement, say how many do);
+- zone accuracy and the confusion matrix (truth rows, estimate columns, over every frame;
+  unknown counts as wrong), and ``zone3_missed``: Zone III frames called I or II;
+- lumen-centre error: px between the backend's lumen centre and the same estimator run on
+  the simulator's depth (the definition: the robust maximum-depth point), at the frame's size;
+- frames/s of backend + core on this machine (rendering excluded).
+
+The seeds default to 0, 1, 2, disjoint from the training seeds (1000 and up).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from bris.schemas.messages import Zone
+from bris.services.perception.backends import BackendUnavailableError, DepthBackend, make_backend
+from bris.services.perception.core import PerceptionCore, PerceptionParams, lumen_centre
+from bris.services.perception.dataset import Sample, render_sequence
+from bris.services.sim.airway import AirwaySpecError
+
+ZONES = (Zone.I, Zone.II, Zone.III, Zone.UNKNOWN)
+MAE_RANGE_M = (0.0, 0.10)
+
+
+@dataclass(frozen=True)
+class FrameResult:
+    variant: str
+    truth_m: float
+    estimate_m: float | None
+    zone_truth: Zone
+    zone_estimate: Zone
+    lumen_error_px: float
+    seconds: float
+
+
+def run_sequence(
+    samples: list[Sample], backend: DepthBackend, params: PerceptionParams
+) -> list[FrameResult]:
+    """One insertion through a fresh core, in order."""
+    from bris.schemas.base import Header
+    from bris.schemas.messages import CameraId, ImageEncoding, ImageFrame
+    from bris.services.perception.core import check_frame
+
+    core = PerceptionCore(params, metric=backend.metric)
+    out: list[FrameResult] = []
+    for sample in samples:
+        height, width = sample.rgb.shape[:2]
+        frame = ImageFrame(
+            header=Header(source="eval", seq=sample.index, stamp_ns=0),
+            camera=CameraId.FOB,
+            encoding=ImageEncoding.JPEG,
+            width_px=width,
+            height_px=height,
+            data=sample.jpeg,
+        )
+        started = time.perf_counter()
+        verdict = check_frame(frame, params.frame, params.field_stop)
+        if verdict.rgb is None:
+            result = core.bad_frame(verdict.problem or "bad")
+        else:
+            depth = backend.estimate(verdict.rgb, sample.depth_m)
+            result = core.assess(depth, (width, height), sample.insertion_m)
+        seconds = time.perf_counter() - started
+        truth_lumen = lumen_centre(
+            sample.depth_m,
+            (width, height),
+            top_fraction=params.lumen_top_fraction,
+            blur=params.lumen_blur,
+            field_stop=params.field_stop,
+        )
+        if result.lumen_center_px is None:
+            error = float(np.hypot(width, height))
+        else:
+            error = float(np.hypot(*np.subtract(result.lumen_center_px, truth_lumen.centre_px)))
+        out.append(
+            FrameResult(
+                sample.variant,
+                sample.carina_distance_m,
+                result.carina_distance_m,
+                sample.zone,
+                result.zone,
+                error,
+                seconds,
+            )
+        )
+    return out
+
+
+def summarise(results: list[FrameResult]) -> dict[str, object]:
+    in_range = [r for r in results if MAE_RANGE_M[0] < r.truth_m <= MAE_RANGE_M[1]]
+    with_estimate = [r for r in in_range if r.estimate_m is not None]
+
+    def errors(variant: str | None) -> np.ndarray:
+        chosen = [r for r in with_estimate if variant is None or r.variant == variant]
+        return np.array([abs((r.estimate_m or 0.0) - r.truth_m) for r in chosen]) * 1000.0
+
+    def mae(e: np.ndarray) -> float | None:
+        return round(float(e.mean()), 3) if e.size else None
+
+    every = errors(None)
+    confusion = {
+        t.value: {
+            e.value: sum(1 for r in results if r.zone_truth is t and r.zone_estimate is e)
+            for e in ZONES
+        }
+        for t in ZONES
+    }
+    correct = sum(1 for r in results if r.zone_truth is r.zone_estimate)
+    seconds = sum(r.seconds for r in results)
+    return {
+        "mae_mm": mae(every),
+        "sd_mm": round(float(every.std()), 3) if every.size else None,
+        "mae_mm_standard": mae(errors("standard")),
+        "mae_mm_constrained": mae(errors("constrained")),
+        "within_20mm": round(float(np.mean(every <= 20.0)), 4) if every.size else None,
+        "distance_coverage": round(len(with_estimate) / max(1, len(in_range)), 4),
+        "distance_coverage_within_50mm": round(
+            sum(1 for r in with_estimate if r.truth_m <= 0.05)
+            / max(1, sum(1 for r in in_range if r.truth_m <= 0.05)),
+            4,
+        ),
+        "zone_accuracy": round(correct / max(1, len(results)), 4),
+        "zone3_missed": sum(
+            1 for r in results if r.zone_truth is Zone.III and r.zone_estimate in (Zone.I, Zone.II)
+        ),
+        "zone_confusion": confusion,
+        "lumen_error_px": round(float(np.mean([r.lumen_error_px for r in results])), 2),
+        "fps": round(len(results) / seconds, 1) if seconds > 0 else None,
+        "frames": len(results),
+    }
+
+
+def _sequence(airway: str, seed: int, cache: Path | None) -> list[Sample]:
+    """Rendered frames of one insertion (from ``cache`` when given and present)."""
+    import pickle
+
+    if cache is not None:
+        cache.mkdir(parents=True, exist_ok=True)
+        name = "".join(c if c.isalnum() else "_" for c in airway)
+        path = cache / f"{name}_{seed}.pkl"
+        if path.is_file():
+            with path.open("rb") as f:
+                loaded: list[Sample] = pickle.load(f)
+                return loaded
+    samples = list(render_sequence(airway, seed))
+    if cache is not None:
+        with path.open("wb") as f:
+            pickle.dump(samples, f)
+    return samples
+
+
+def evaluate(
+    airways: list[str],
+    backend_name: str,
+    seeds: list[int],
+    params: PerceptionParams | None = None,
+    cache: Path | None = None,
+) -> dict[str, object]:
+    params = params or PerceptionParams()
+    backend = make_backend(backend_name)
+    results: list[FrameResult] = []
+    per_airway: dict[str, object] = {}
+    for airway in airways:
+        airway_results: list[FrameResult] = []
+        for seed in seeds:
+            started = time.monotonic()
+            samples = _sequence(airway, seed, cache)
+            got = run_sequence(samples, backend, params)
+            airway_results.extend(got)
+            print(
+                f"eval {backend_name}: {airway} seed {seed}: {len(got)} frames "
+                f"({time.monotonic() - started:.0f} s)",
+                file=sys.stderr,
+            )
+        results.extend(airway_results)
+        summary = summarise(airway_results)
+        per_airway[airway] = {
+            k: summary[k] for k in ("mae_mm", "sd_mm", "zone_accuracy", "zone3_missed", "frames")
+        }
+    return {
+        "backend": backend_name,
+        "airways": airways,
+        "seeds": seeds,
+        **summarise(results),
+        "per_airway": per_airway,
+    }
+
+
+def main(
+    airways: list[str], backend: str, seeds: list[int], cache: Path | None, as_json: bool
+) -> int:
+    try:
+        report = evaluate(airways, backend, seeds, cache=cache)
+    except (AirwaySpecError, BackendUnavailableError, ValueError) as exc:
+        print(f"bris perception eval: {exc}", file=sys.stderr)
+        return 2
+    if as_json:
+        print(json.dumps(report))
+    else:
+        for key, value in report.items():
+            print(f"{key:20s} {value}")
+    return 0

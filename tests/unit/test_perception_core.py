@@ -1,0 +1,366 @@
+"""Perception's pure core: zones, hysteresis, cues, the lumen vector, carina detection, scale
+recovery and bad frames, table-driven on synthetic depth maps of a tube with a carina."""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from bris.schemas.base import Header
+from bris.schemas.messages import CameraId, Cue, ImageEncoding, ImageFrame, Zone
+from bris.services.perception.backends import DepthMap
+from bris.services.perception.core import (
+    CarinaParams,
+    FrameCheck,
+    PerceptionCore,
+    PerceptionParams,
+    ScaleParams,
+    ZoneClassifier,
+    ZoneParams,
+    check_frame,
+    cue_for,
+    find_carina,
+    lumen_centre,
+    ring_depth,
+)
+
+SIZE = 128
+FOVY_DEG = 100.0
+
+
+def airway_depth(distance_m: float, radius_m: float, size: int = SIZE) -> np.ndarray:
+    """Depth along the view axis of a camera on the axis of a tube of ``radius_m`` whose
+    carina (a wall across the tube with two bronchial openings, left and right) is
+    ``distance_m`` ahead: the wall where it is nearer, the carina plane, or 3 cm more
+    through an opening."""
+    f = 0.5 * size / math.tan(math.radians(0.5 * FOVY_DEG))
+    y, x = np.mgrid[0:size, 0:size].astype(np.float64)
+    c = 0.5 * (size - 1)
+    dx, dy = (x - c) / f, (y - c) / f  # ray direction per unit depth
+    tan_phi = np.hypot(dx, dy)
+    wall = radius_m / np.maximum(tan_phi, 1e-9)
+    # where the ray meets the carina plane
+    px, py = dx * distance_m, dy * distance_m
+    opening = np.hypot(np.abs(px) - 0.55 * radius_m, py) < 0.35 * radius_m
+    beyond = np.where(opening, distance_m + 0.03, distance_m)
+    depth = np.where(wall < distance_m, wall, beyond)
+    return depth.astype(np.float32)
+
+
+def frame(data: bytes, width: int = SIZE, height: int = SIZE) -> ImageFrame:
+    return ImageFrame(
+        header=Header(source="test", seq=1, stamp_ns=1),
+        camera=CameraId.FOB,
+        encoding=ImageEncoding.JPEG,
+        width_px=width,
+        height_px=height,
+        data=data,
+    )
+
+
+def jpeg(rgb: np.ndarray) -> bytes:
+    ok, buffer = cv2.imencode(".jpg", rgb[..., ::-1].copy(), [cv2.IMWRITE_JPEG_QUALITY, 90])
+    assert ok
+    return bytes(buffer.tobytes())
+
+
+def airway_picture(size: int = SIZE) -> np.ndarray:
+    """An image that looks like a lit tube: bright wall, dark lumen, textured."""
+    depth = airway_depth(0.03, 0.009, size)
+    light = np.clip(0.006 / depth, 0.0, 1.0) ** 0.8
+    rng = np.random.default_rng(0)
+    grey = np.clip(light * 220.0 + rng.normal(0, 4, light.shape), 0, 255)
+    return np.stack([grey, grey * 0.6, grey * 0.55], axis=-1).astype(np.uint8)
+
+
+# --- zones, hysteresis, cues ------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("distance_mm", "zone"),
+    [
+        (0.0, Zone.III),
+        (9.9, Zone.III),
+        (11.4, Zone.III),  # inside the 1.5 mm safety margin above 1 cm
+        (11.6, Zone.II),
+        (20.0, Zone.II),
+        (49.9, Zone.II),
+        (50.0, Zone.I),
+        (120.0, Zone.I),
+    ],
+)
+def test_zone_thresholds(distance_mm: float, zone: Zone) -> None:
+    assert ZoneClassifier(ZoneParams()).raw(distance_mm / 1000) is zone
+
+
+def test_thresholds_come_from_config() -> None:
+    zones = ZoneClassifier(ZoneParams(zone3_below_m=0.02, zone2_below_m=0.06, zone3_margin_m=0.0))
+    assert zones.raw(0.019) is Zone.III
+    assert zones.raw(0.021) is Zone.II
+    assert zones.raw(0.059) is Zone.II
+    assert zones.raw(0.061) is Zone.I
+
+
+def test_zone_params_reject_overlapping_thresholds() -> None:
+    with pytest.raises(ValueError, match="zone2_below_m"):
+        ZoneParams(zone3_below_m=0.03, zone2_below_m=0.03)
+
+
+def test_hysteresis_stops_flicker_at_the_zone_ii_boundary() -> None:
+    zones = ZoneClassifier(ZoneParams(hysteresis_m=0.002))
+    noisy = [0.051, 0.0495, 0.0505, 0.0498, 0.0512, 0.0501, 0.0499]
+    seen = [zones.update(d) for d in noisy]
+    # I until the first reading below 5 cm, then II however the noise goes (< 5.2 cm)
+    assert seen == [Zone.I] + [Zone.II] * 6
+    assert zones.update(0.0521) is Zone.I  # back out only past the hysteresis
+
+
+def test_toward_the_carina_is_never_late_and_zone_iii_needs_the_carina_to_leave() -> None:
+    zones = ZoneClassifier(ZoneParams(hysteresis_m=0.002))
+    assert zones.update(0.03) is Zone.II
+    assert zones.update(0.0110) is Zone.III  # at once (inside the safety margin)
+    assert zones.update(0.0125) is Zone.III  # within the hysteresis
+    assert zones.update(0.03, carina_seen=False) is Zone.III  # a lone guess, e.g. in a bronchus
+    assert zones.update(0.03, carina_seen=True) is Zone.II
+
+
+def test_unknown_distance_is_unknown_and_keeps_the_state() -> None:
+    zones = ZoneClassifier(ZoneParams())
+    zones.update(0.005)
+    assert zones.update(None) is Zone.UNKNOWN
+    assert zones.update(0.0125) is Zone.III  # still III: the hysteresis survived the gap
+
+
+@pytest.mark.parametrize(
+    ("zone", "confidence", "cue"),
+    [
+        (Zone.I, 0.9, Cue.ADVANCE),
+        (Zone.I, 0.49, Cue.NONE),  # low confidence never yields Advance
+        (Zone.I, 0.0, Cue.NONE),
+        (Zone.II, 0.9, Cue.MAINTAIN),
+        (Zone.II, 0.1, Cue.MAINTAIN),
+        (Zone.III, 0.9, Cue.WITHDRAW),
+        (Zone.III, 0.1, Cue.WITHDRAW),
+        (Zone.UNKNOWN, 1.0, Cue.NONE),
+    ],
+)
+def test_cue_table(zone: Zone, confidence: float, cue: Cue) -> None:
+    assert cue_for(zone, confidence, PerceptionParams()) is cue
+
+
+def test_low_confidence_never_advances_for_any_zone_or_table() -> None:
+    params = PerceptionParams(
+        cue_table={
+            Zone.I: Cue.ADVANCE,
+            Zone.II: Cue.ADVANCE,
+            Zone.III: Cue.WITHDRAW,
+            Zone.UNKNOWN: Cue.NONE,
+        }
+    )
+    for zone in Zone:
+        for confidence in np.linspace(0.0, 1.0, 21):
+            if cue_for(zone, float(confidence), params) is Cue.ADVANCE:
+                assert confidence >= params.min_advance_confidence
+
+
+def test_cue_table_cannot_advance_on_unknown() -> None:
+    table = {
+        Zone.I: Cue.ADVANCE,
+        Zone.II: Cue.MAINTAIN,
+        Zone.III: Cue.WITHDRAW,
+        Zone.UNKNOWN: Cue.ADVANCE,
+    }
+    with pytest.raises(ValueError, match="unknown"):
+        PerceptionParams(cue_table=table)
+
+
+# --- lumen vector -----------------------------------------------------------------------------
+
+
+def bump(cx: float, cy: float, size: int = SIZE) -> np.ndarray:
+    y, x = np.mgrid[0:size, 0:size].astype(np.float64)
+    return (0.01 + 0.05 * np.exp(-((x - cx) ** 2 + (y - cy) ** 2) / (2 * 8.0**2))).astype(
+        np.float32
+    )
+
+
+@pytest.mark.parametrize(
+    ("offset", "sign"),
+    [
+        ((25.0, 0.0), (1, 0)),  # lumen right of centre: v_x > 0
+        ((-25.0, 0.0), (-1, 0)),
+        ((0.0, -25.0), (0, -1)),  # lumen above centre: v_y < 0 (y down)
+        ((0.0, 25.0), (0, 1)),
+        ((18.0, 18.0), (1, 1)),
+    ],
+)
+def test_lumen_vector_sign_convention(offset: tuple[float, float], sign: tuple[int, int]) -> None:
+    c = 0.5 * (SIZE - 1)
+    lumen = lumen_centre(bump(c + offset[0], c + offset[1]), (SIZE, SIZE))
+    vx, vy = lumen.misalignment_px
+    assert lumen.centre_px == pytest.approx((c + offset[0], c + offset[1]), abs=2.0)
+    for value, expected in zip((vx, vy), sign, strict=True):
+        if expected == 0:
+            assert abs(value) < 2.0
+        else:
+            assert math.copysign(1, value) == expected and abs(value) > 15.0
+
+
+def test_lumen_is_in_frame_pixels_whatever_the_depth_map_size() -> None:
+    c = 0.5 * (SIZE - 1)
+    lumen = lumen_centre(bump(c + 20, c), (512, 512))
+    assert lumen.misalignment_px[0] == pytest.approx(80.0, abs=8.0)  # 20 px of 128 → 80 of 512
+
+
+def test_lumen_centre_ignores_a_single_noisy_pixel() -> None:
+    c = 0.5 * (SIZE - 1)
+    depth = bump(c + 20, c)
+    depth[30, 30] = 10.0  # a hot pixel far deeper than anything
+    lumen = lumen_centre(depth, (SIZE, SIZE))
+    assert lumen.centre_px == pytest.approx((c + 20, c), abs=3.0)
+
+
+def test_principal_point_offset_moves_c_cam() -> None:
+    c = 0.5 * (SIZE - 1)
+    lumen = lumen_centre(bump(c, c), (SIZE, SIZE), principal_offset_px=(5.0, -3.0))
+    assert lumen.misalignment_px == pytest.approx((-5.0, 3.0), abs=1.5)
+
+
+# --- carina ------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("distance_mm", [6.0, 12.0, 20.0, 35.0])
+def test_carina_is_found_with_its_ridge_depth(distance_mm: float) -> None:
+    found = find_carina(airway_depth(distance_mm / 1000, 0.009), CarinaParams())
+    assert found.detected and found.confidence > 0.5
+    assert found.ridge_depth * 1000 == pytest.approx(distance_mm, rel=0.15)
+    assert len(found.openings_px) == 2
+
+
+def test_a_plain_tube_has_no_carina() -> None:
+    depth = airway_depth(0.5, 0.009)  # the carina far beyond the view: a lone dark lumen
+    found = find_carina(depth, CarinaParams())
+    assert not found.detected and found.confidence == 0.0
+
+
+def test_ring_depth_is_the_wall_and_scales_with_the_map() -> None:
+    depth = airway_depth(0.03, 0.009)
+    ring = ring_depth(depth, ScaleParams())
+    assert ring == pytest.approx(0.0080, rel=0.1)  # R / tan(48 deg) for R = 9 mm
+    assert ring_depth(3.7 * depth, ScaleParams()) == pytest.approx(3.7 * ring, rel=1e-5)
+
+
+# --- scale recovery ---------------------------------------------------------------------------
+
+
+def advance(
+    core: PerceptionCore,
+    distances_m: np.ndarray,
+    radius_m: float,
+    carina_at_m: float,
+    scales: np.ndarray,
+) -> list[float | None]:
+    """Feed frames along an advance: insertion ``carina_at - D``, relative depth at a
+    different arbitrary scale every frame."""
+    out = []
+    for d, k in zip(distances_m, scales, strict=True):
+        depth = DepthMap(k * airway_depth(float(d), radius_m), metric=False)
+        out.append(core.assess(depth, (SIZE, SIZE), carina_at_m - float(d)).carina_distance_m)
+    return out
+
+
+def test_scale_changes_between_frames_do_not_change_the_distance() -> None:
+    depth = airway_depth(0.025, 0.009)
+    got = []
+    for k in (1.0, 0.2, 7.5, 1e3):
+        core = PerceptionCore(PerceptionParams())
+        got.append(
+            core.assess(DepthMap(k * depth, metric=False), (SIZE, SIZE), None).carina_distance_m
+        )
+    assert got[0] is not None
+    assert got == pytest.approx([got[0]] * 4, rel=1e-4)
+
+
+def test_odometry_recovers_the_scale_of_a_wide_trachea() -> None:
+    """A trachea 22 mm wide (the prior assumes 18): the ring is deeper than the prior says,
+    so frame-by-frame distances are too short by ~20 %; over a 4 cm advance the odometry fit
+    recovers kappa and the distance comes right, while each frame's scale jumps at random."""
+    rng = np.random.default_rng(3)
+    distances = np.linspace(0.05, 0.012, 39)  # 1 mm steps
+    scales = np.exp(rng.uniform(-2.0, 2.0, distances.size))
+    radius = 0.011
+    prior_only = PerceptionCore(PerceptionParams())
+    first = prior_only.assess(
+        DepthMap(airway_depth(0.02, radius), metric=False), (SIZE, SIZE), None
+    )
+    assert first.carina_distance_m is not None
+    assert abs(first.carina_distance_m - 0.02) > 0.002  # the prior alone is off
+    core = PerceptionCore(PerceptionParams())
+    got = advance(core, distances, radius, carina_at_m=0.25, scales=scales)
+    errors = [abs((g or 0.0) - d) for g, d in zip(got[-5:], distances[-5:], strict=True)]
+    assert max(errors) < 0.001
+    assert core.tracker.fit(0.25 - 0.015) is not None
+
+
+def test_dead_reckoning_keeps_zone_iii_inside_a_bronchus() -> None:
+    core = PerceptionCore(PerceptionParams())
+    distances = np.linspace(0.05, 0.008, 22)
+    advance(core, distances, 0.009, carina_at_m=0.25, scales=np.ones(distances.size))
+    # past the carina: the view is a plain tube again, the insertion says 5 mm beyond it
+    tube = DepthMap(airway_depth(0.5, 0.007), metric=False)
+    result = core.assess(tube, (SIZE, SIZE), 0.255)
+    assert result.zone is Zone.III and result.cue is Cue.WITHDRAW
+    assert result.carina_distance_m == 0.0
+
+
+def test_metric_backend_distance_is_the_ridge_depth() -> None:
+    core = PerceptionCore(PerceptionParams(), metric=True)
+    result = core.assess(DepthMap(airway_depth(0.03, 0.009), metric=True), (SIZE, SIZE), None)
+    assert result.carina_distance_m == pytest.approx(0.03, abs=0.002)
+    assert result.zone is Zone.II and result.cue is Cue.MAINTAIN
+
+
+# --- bad frames -------------------------------------------------------------------------------
+
+
+def bad_frames() -> list[tuple[str, ImageFrame]]:
+    good = airway_picture()
+    small = cv2.resize(good, (64, 64))
+    return [
+        ("corrupt", frame(b"\xff\xd8\xff\xe0 this is not a JPEG at all")),
+        ("truncated", frame(jpeg(good)[:300])),
+        ("wrong size", frame(jpeg(small), width=SIZE, height=SIZE)),
+        ("tiny", frame(jpeg(cv2.resize(good, (16, 16))), width=16, height=16)),
+        ("black", frame(jpeg(np.zeros((SIZE, SIZE, 3), np.uint8)))),
+        ("saturated", frame(jpeg(np.full((SIZE, SIZE, 3), 255, np.uint8)))),
+        ("flat", frame(jpeg(np.full((SIZE, SIZE, 3), 128, np.uint8)))),
+    ]
+
+
+@pytest.mark.parametrize(("name", "bad"), bad_frames(), ids=[n for n, _ in bad_frames()])
+def test_bad_frames_give_no_confidence_and_never_advance(name: str, bad: ImageFrame) -> None:
+    params = PerceptionParams()
+    verdict = check_frame(bad, params.frame)
+    assert verdict.rgb is None and verdict.problem
+    core = PerceptionCore(params)
+    result = core.bad_frame(verdict.problem)
+    assert result.confidence == 0.0
+    assert result.cue is not Cue.ADVANCE and result.cue is Cue.NONE
+    assert result.zone is Zone.UNKNOWN and result.carina_distance_m is None
+
+
+def test_a_good_frame_passes_the_checks() -> None:
+    verdict = check_frame(frame(jpeg(airway_picture())), FrameCheck())
+    assert verdict.problem is None and verdict.rgb is not None
+    assert verdict.rgb.shape == (SIZE, SIZE, 3)
+
+
+def test_a_wall_filling_the_view_is_unknown_not_advance() -> None:
+    """No carina and no deep lumen (the tip against the wall): no distance, no Advance."""
+    core = PerceptionCore(PerceptionParams())
+    flat = DepthMap(np.full((SIZE, SIZE), 0.004, np.float32) + bump(64, 64) * 0.01, metric=False)
+    result = core.assess(flat, (SIZE, SIZE), None)
+    assert result.cue is not Cue.ADVANCE
