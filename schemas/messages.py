@@ -431,6 +431,11 @@ class SimTruth(Message):
     contact_force_total_n: NonNegative
     in_bronchus: Literal["left", "right"] | None = None
     in_oesophagus: bool = False
+    lumen_direction_cam: Vector3 | None = Field(
+        default=None,
+        description="unit vector to the centreline 15 mm ahead, tip camera frame "
+        "(x right, y down, z forward)",
+    )
 
 
 class SimContacts(Message):

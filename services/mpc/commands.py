@@ -6,6 +6,48 @@ Only argparse at import time: ``bris --help`` imports every commands module.
 from __future__ import annotations
 
 import argparse
+import importlib
+import os
+from typing import Any
+
+#: Set before numpy loads, so the bench measures one core: BLAS pools read these at import.
+SINGLE_THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def _call(target: str, **kwargs: Any) -> int:
+    module_name, _, function_name = target.partition(":")
+    function = getattr(importlib.import_module(module_name), function_name)
+    code: int = function(**kwargs)
+    return code
+
+
+def _bench(args: argparse.Namespace) -> int:
+    for name in SINGLE_THREAD_ENV:
+        os.environ[name] = "1"
+    return _call(
+        "bris.services.mpc.bench:main",
+        as_json=args.json,
+        steps=args.steps,
+        ipopt_every=args.ipopt_every,
+        artifact=args.artifact,
+        random_model=args.random,
+        lumen=not args.no_lumen,
+        cpu=None if args.cpu < 0 else args.cpu,
+        out=args.out,
+    )
+
+
+def _track(args: argparse.Namespace) -> int:
+    return _call(
+        "bris.services.mpc.track:main",
+        as_json=args.json,
+        artifact=args.artifact,
+        trajectories=args.trajectory,
+        scenes=args.scene,
+        duration_s=args.duration,
+        seed=args.seed,
+        out=args.out,
+    )
 
 
 def add_commands(
@@ -13,3 +55,59 @@ def add_commands(
     bench_sub: argparse._SubParsersAction[argparse.ArgumentParser],
 ) -> None:
     """Add this package's subcommands to ``bris`` (``sub``) and ``bris bench`` (``bench_sub``)."""
+    bench = bench_sub.add_parser(
+        "mpc",
+        help="RTI controller vs a full IPOPT solve: solve time p50/p99, cost gap",
+        description="Benchmark: the MPC's real-time iteration against IPOPT on the same "
+        "problems (goals: p99 <= 2 ms on one core, cost within 5 %).",
+    )
+    bench.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    bench.add_argument("--steps", type=int, default=500, help="closed-loop periods (500)")
+    bench.add_argument(
+        "--ipopt-every",
+        type=int,
+        default=17,
+        help="IPOPT on every N-th period (17: prime to the 50-period episodes, so the "
+        "compared periods cover every phase of an episode alike)",
+    )
+    bench.add_argument("--artifact", default=None, help="dynamics artifact (default: shipped)")
+    bench.add_argument("--random", action="store_true", help="an untrained network instead")
+    bench.add_argument("--no-lumen", action="store_true", help="without the lumen constraint")
+    bench.add_argument("--cpu", type=int, default=0, help="core to pin to (-1: no pinning)")
+    bench.add_argument("--out", default=None, help="also write the JSON here")
+    bench.set_defaults(handler=_bench)
+
+    mpc = sub.add_parser(
+        "mpc",
+        help="the MPC: closed-loop tracking in the simulator",
+        description="The NMPC on the learned dynamics, outside its service: closed-loop "
+        "experiments in the simulator (the service itself is `bris run mpc`).",
+    )
+    mpc_sub = mpc.add_subparsers(dest="mpc_command", metavar="COMMAND", required=True)
+    track = mpc_sub.add_parser(
+        "track",
+        help="track step, circle and figure-eight tip references in the simulator (lockstep): "
+        "tip RMSE of the MPC and of the direct joystick-to-tendon baseline",
+        description="Closed-loop tip tracking in the simulator, lockstep: step, circle and "
+        "figure-eight references in free space and inside the trachea, tip RMSE (mm) of the "
+        "MPC and of the teleop baseline (hat -> tendon torque increments). Needs the trained "
+        "dynamics artifact. See docs/control.md.",
+    )
+    track.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    track.add_argument("--artifact", default=None, help="dynamics artifact (default: shipped)")
+    track.add_argument(
+        "--trajectory",
+        action="append",
+        choices=("step", "circle", "figure8"),
+        help="repeatable (default: all three)",
+    )
+    track.add_argument(
+        "--scene",
+        action="append",
+        choices=("free", "trachea"),
+        help="repeatable (default: both)",
+    )
+    track.add_argument("--duration", type=float, default=6.0, help="seconds per run")
+    track.add_argument("--seed", type=int, default=0)
+    track.add_argument("--out", default=None, help="also write the JSON here")
+    track.set_defaults(handler=_track)

@@ -249,6 +249,9 @@ RING_SPACING_M = {
     "oesophagus": 0.015,
 }
 BOX_WIDTH_M = 0.007
+#: The FOB tip camera's vertical field of view (square image: horizontal too); endoscopes
+#: see 90–120°.
+TIP_CAMERA_FOVY_DEG = 100.0
 WALL_THICKNESS_M = 0.004
 CAP_TILE_M = 0.004
 VISUAL_COLUMNS = 64
@@ -1625,7 +1628,7 @@ def _fob_xml(
                 )
             out.append(
                 f'<camera name="tip" pos="0 0 {length + 0.0002:.6g}" xyaxes="-1 0 0 0 1 0" '
-                'fovy="100"/>'
+                f'fovy="{TIP_CAMERA_FOVY_DEG:g}"/>'
             )
             out.append(
                 f'<light name="tip_light" type="spot" pos="0 0 {length:.6g}" dir="0 0 1" '

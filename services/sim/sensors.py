@@ -214,6 +214,8 @@ class GroundTruth:
     contacts: ContactSummary  # the FOB's, with the airway
     carina_m: np.ndarray
     et_contacts: ContactSummary | None = None  # the ET tube's, with the airway
+    #: unit vector toward the centreline ahead, tip camera frame (x right, y down, z forward)
+    lumen_direction_cam: np.ndarray | None = None
 
     @property
     def tip_carina_distance_m(self) -> float:
@@ -236,6 +238,9 @@ class GroundTruth:
             "contact_force_total_n": float(self.contacts.total_normal_n),
             "in_bronchus": bronchus,
             "in_oesophagus": location.path == "oesophagus",
+            "lumen_direction_cam": None
+            if self.lumen_direction_cam is None
+            else np.asarray(self.lumen_direction_cam, dtype=np.float64),
         }
 
 

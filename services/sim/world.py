@@ -465,6 +465,31 @@ class SimWorld:
         g = self.geometry
         return self.zones.classify(location, g.carina_s_m - g.trachea_start_s_m)
 
+    def lumen_target_m(self, lookahead_m: float = 0.015) -> np.ndarray:
+        """The airway centreline point ``lookahead_m`` ahead of the tip (beyond the carina,
+        along the tracheal axis): where an operator who knows the anatomy would aim."""
+        g = self.geometry
+        tip = self.data.site_xpos[self._tip_site]
+        where = g.locate(tip)
+        ahead = (where.s_m if where.path == "main" else g.carina_s_m) + lookahead_m
+        if ahead <= g.carina_s_m:
+            return np.asarray(g.point_at(ahead), dtype=np.float64)
+        return np.asarray(g.carina_m + (ahead - g.carina_s_m) * g.axis, dtype=np.float64)
+
+    def lumen_direction_cam(self, lookahead_m: float = 0.015) -> np.ndarray:
+        """Unit vector to :meth:`lumen_target_m` in the tip camera's frame (x right, y down,
+        z forward)."""
+        tip = self.tip_state()
+        direction = self.lumen_target_m(lookahead_m) - tip.position_m
+        direction = direction / max(float(np.linalg.norm(direction)), 1e-9)
+        return np.array(
+            [
+                float(direction @ tip.image_right),
+                -float(direction @ tip.image_up),
+                float(direction @ tip.forward),
+            ]
+        )
+
     def truth(self, include_et: bool = False) -> GroundTruth:
         """Ground truth now; with ``include_et`` also the ET tube's wall contacts (measured
         on demand, about a millisecond: off by default for lockstep loops)."""
@@ -482,6 +507,7 @@ class SimWorld:
             contacts=self.contacts(),
             carina_m=self.geometry.carina_m.copy(),
             et_contacts=self.et_contacts() if include_et else None,
+            lumen_direction_cam=self.lumen_direction_cam(),
         )
 
     # ------------------------------------------------------------------ pictures
@@ -906,16 +932,9 @@ class CentrelineAutopilot:
     def update(self, dt_s: float) -> np.ndarray:
         """Set the tendon currents; the pointing error (up, right) in rad."""
         w = self.world
-        g = w.geometry
         tip = w.tip_state()
-        where = g.locate(tip.position_m)
-        s = where.s_m if where.path == "main" else g.carina_s_m
-        ahead = s + self.lookahead_m
-        if ahead <= g.carina_s_m:
-            target = g.point_at(ahead)
-        else:
-            target = g.carina_m + (ahead - g.carina_s_m) * g.axis
-        direction = target - tip.position_m
+        where = w.geometry.locate(tip.position_m)
+        direction = w.lumen_target_m(self.lookahead_m) - tip.position_m
         direction = direction / np.linalg.norm(direction)
         error = np.array(
             [

@@ -2,9 +2,11 @@
 
 It stands in for the clinician in trials and the demo. It sees what the console shows
 (:class:`Percept`): the procedure phase and its allowed next steps, and — with visual
-guidance — perception's cue, zone, tip-to-carina distance and the lumen vector; without
-guidance only what a person makes of the raw endoscope image (the trial harness supplies
-that estimate, noisier: :class:`OperatorProfile` says how much). It acts through the
+guidance — perception's cue, zone, tip-to-carina distance and the lumen arrow; and it
+reads the anatomy in the raw endoscope image itself, as a bronchoscopist does (the shell
+supplies that reading, coarser than the arrow: :class:`OperatorProfile` and the service
+say how much). It steers by the arrow while guidance is reliable, by its own reading
+otherwise (no guidance, or perception unsure, as in the pharynx). It acts through the
 joystick, with the teleop mapping's assignments (``bris.services.teleop.core``): the hat
 steers, the advance axis (y) advances what the phase gives the stick, buttons go to
 waypoints. Human-like:
@@ -49,7 +51,10 @@ class OperatorProfile(BaseModel):
     stick_noise: float = Field(default=0.03, ge=0.0, le=0.5, description="SD, normalised stick")
     tremor_amplitude: float = Field(default=0.02, ge=0.0, le=0.5)
     tremor_hz: float = Field(default=8.0, gt=0.0, le=30.0)
-    steer_deadband_px: float = Field(default=10.0, ge=0.0, description="|v| ignored below")
+    steer_deadband_px: float = Field(default=10.0, ge=0.0, description="|arrow| ignored below")
+    own_deadband_px: float = Field(
+        default=18.0, ge=0.0, description="without the arrow, misalignment judged by eye"
+    )
     late_release_p: float = Field(default=0.1, ge=0.0, le=1.0, description="hat held a step late")
     advance_stick: float = Field(default=0.8, gt=0.0, le=1.0, description="far from target")
     approach_stick: float = Field(default=0.3, gt=0.0, le=1.0, description="near the target")
@@ -79,7 +84,9 @@ class Percept:
     cue: Cue | None = None  # None: no guidance shown (or no assessment)
     zone: Zone | None = None
     carina_distance_m: float | None = None
-    misalignment_px: tuple[float, float] | None = None  # x right, y down
+    misalignment_px: tuple[float, float] | None = None  # the guidance arrow: x right, y down
+    #: where the operator's own reading of the anatomy says the lumen is (the same frame)
+    own_misalignment_px: tuple[float, float] | None = None
     arm_moving: bool = False
     arm_waypoint: str | None = None
     fob_insertion_m: float = 0.0
@@ -225,9 +232,13 @@ class SimulatedOperator:
         if self._withdrawing and cleared and not too_close:
             self._withdrawing = False
         self._withdrawing = self._withdrawing or too_close
+        # Steer by the guidance arrow while guidance is reliable, else by one's own reading.
+        arrow = seen.misalignment_px if seen.cue not in (None, Cue.NONE) else None
+        aim = arrow if arrow is not None else seen.own_misalignment_px
+        deadband = p.steer_deadband_px if arrow is not None else p.own_deadband_px
         hat = (0, 0)
-        if seen.misalignment_px is not None:
-            hat = hat_from_misalignment(seen.misalignment_px, p.steer_deadband_px)
+        if aim is not None:
+            hat = hat_from_misalignment(aim, deadband)
         if hat == (0, 0) and self._hat != (0, 0) and self._rng.random() < p.late_release_p:
             hat = self._hat  # released a moment late
         self._hat = hat
@@ -235,9 +246,9 @@ class SimulatedOperator:
             self._on_target_since_s = None
             self._lost = False
             return -p.withdraw_stick, hat, False, started
-        if seen.misalignment_px is None or seen.cue is Cue.NONE:
-            # The view is lost (a wall, fogging): back off slowly, still steering the way the
-            # lumen was, until it shows again. Each episode is a corrective withdrawal.
+        if aim is None:
+            # The view is lost (nothing to aim at): back off slowly, still steering the way
+            # the lumen was, until it shows again. Each episode is a corrective withdrawal.
             began = not self._lost
             self._lost = True
             self._on_target_since_s = None
@@ -247,8 +258,8 @@ class SimulatedOperator:
             self._last_steer = hat
         if distance is None:
             # No distance to judge by (the carina not in view yet): go on while guidance
-            # says Advance.
-            forward = p.advance_stick if seen.cue is Cue.ADVANCE else 0.0
+            # says Advance, else creep on, steering (the pharynx, perception unsure).
+            forward = p.advance_stick if seen.cue is Cue.ADVANCE else p.approach_stick
             return forward, hat, False, False
         error = distance - p.target_distance_m
         on_target = abs(error) <= p.target_tolerance_m and seen.cue is not Cue.ADVANCE

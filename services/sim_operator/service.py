@@ -7,10 +7,14 @@ the phase, and the console: perception's assessment while it is fresh
 (``assessment_stale_s``; stale → shown as stale, so no cue and no distance), the arm, the
 axes — and steps :class:`~.core.SimulatedOperator`.
 
-``guidance = false`` is the paper's ablation: no cue, no zone, no distance, no arrow. The
-operator then steers for the dark hole in the raw FOB frame (:mod:`.vision`) and judges the
-distance to the carina by eye: the simulator's true distance (``sim/truth``, read here only
-to model a person's judgement) plus a per-run bias and per-frame noise.
+A person also reads the anatomy in the raw view (the glottis, the tracheal rings, the
+lumen ahead). That reading is modelled from the simulator's truth (``sim/truth``, read here
+only to model a person's eyes, never by the rig's services): the direction of the airway
+centreline 15 mm ahead of the tip, projected into the image (``image_size_px``,
+``TIP_CAMERA_FOVY_DEG``), with a per-glance error (``own_noise_px``, redrawn every
+``glance_s``). ``guidance = false`` is the paper's ablation: no cue, no zone, no distance,
+no arrow; the operator steers by that reading alone and judges the distance to the carina
+by eye: the true distance plus a per-run bias and per-glance noise.
 
 The ET tip "shows in the FOB view" when the ET axis has come ``et_visible_gap_m`` further
 than the FOB axis: with both carriages at zero the ET tip rides that far behind the FOB tip.
@@ -19,19 +23,34 @@ than the FOB axis: with both carriages at zero the ET tip rides that far behind 
 from __future__ import annotations
 
 import logging
+import math
 
 import numpy as np
 from pydantic import Field
 
 from bris.schemas import messages as m
 from bris.schemas.topics import Topics
+from bris.services.sim.mjcf import TIP_CAMERA_FOVY_DEG
 from bris.services.sim_operator.core import OperatorProfile, Percept, SimulatedOperator
-from bris.services.sim_operator.vision import dark_lumen_offset, decode_gray
 from bris.shared.service import LoopConfig, Runtime, ServiceDefinition
 
 log = logging.getLogger(__name__)
 
 NAME = "sim-operator"
+
+
+def project(direction_cam: np.ndarray, size_px: int, fovy_deg: float) -> tuple[float, float]:
+    """A camera-frame direction → its offset from the image centre in pixels (x right, y
+    down); a direction off the image's edge (or behind) is put on the edge, toward it."""
+    x, y, z = (float(v) for v in direction_cam)
+    half = size_px / 2.0
+    focal = half / math.tan(math.radians(fovy_deg) / 2.0)
+    if z > 1e-6:
+        u, v = focal * x / z, focal * y / z
+        if max(abs(u), abs(v)) <= half:
+            return (u, v)
+    norm = math.hypot(x, y)
+    return (0.0, 0.0) if norm < 1e-9 else (half * x / norm, half * y / norm)
 
 
 class SimOperatorConfig(LoopConfig):
@@ -43,7 +62,10 @@ class SimOperatorConfig(LoopConfig):
     phase_stale_s: float = Field(default=1.0, gt=0.0, le=10.0)
     et_visible_gap_m: float = Field(default=0.02, ge=0.0, le=0.1)
     unguided_bias_sd_m: float = Field(default=0.006, ge=0.0, description="by-eye, per run")
-    unguided_noise_sd_m: float = Field(default=0.004, ge=0.0, description="by-eye, per frame")
+    unguided_noise_sd_m: float = Field(default=0.004, ge=0.0, description="by-eye, per glance")
+    own_noise_px: float = Field(default=8.0, ge=0.0, description="reading the lumen by eye")
+    glance_s: float = Field(default=0.2, gt=0.0, le=5.0, description="a new look this often")
+    image_size_px: int = Field(default=256, ge=16, le=4096, description="the FOB view's width")
     name: str = Field(default="operator-a", min_length=1, max_length=64)
 
 
@@ -59,13 +81,13 @@ class SimOperatorNode:
         self._assessment = bus.latest(Topics.ASSESSMENT)
         self._arm = bus.latest(Topics.ARM_STATE)
         self._axes = bus.latest(Topics.LINEAR_STATE)
-        self._frames = bus.latest(Topics.CAMERA_FOB) if not config.guidance else None
-        self._truth = bus.latest(Topics.SIM_TRUTH) if not config.guidance else None
+        self._truth = bus.latest(Topics.SIM_TRUTH)
         self._joystick = bus.publisher(Topics.JOYSTICK)
         self._requests = bus.publisher(Topics.PHASE_REQUEST)
         self._start_ns: int | None = None
-        self._seen_lumen: tuple[float, float] | None = None
-        self._seen_distance_m: float | None = None
+        self._glance_ns: int | None = None
+        self._own_noise_px = np.zeros(2)
+        self._distance_noise_m = 0.0
 
     def _fresh(self, age_ns: int | None, limit_s: float) -> bool:
         return age_ns is not None and age_ns <= limit_s * 1e9
@@ -87,6 +109,14 @@ class SimOperatorNode:
             fob, et = axes.fob_insertion.position_m, axes.et_advance.position_m
             fields["fob_insertion_m"] = fob
             fields["et_tip_visible"] = et - fob >= c.et_visible_gap_m
+        self._glance(now_mono_ns)
+        truth = self._truth.get()
+        if truth is not None and truth.lumen_direction_cam is not None:
+            x, y = project(truth.lumen_direction_cam, c.image_size_px, TIP_CAMERA_FOVY_DEG)
+            fields["own_misalignment_px"] = (
+                x + float(self._own_noise_px[0]),
+                y + float(self._own_noise_px[1]),
+            )
         if c.guidance:
             a = self._assessment.get()
             if a is not None and self._fresh(
@@ -98,22 +128,19 @@ class SimOperatorNode:
                     carina_distance_m=a.carina_distance_m,
                     misalignment_px=a.misalignment_px,
                 )
-        else:
-            fields.update(self._by_eye())
+        elif truth is not None:
+            by_eye = truth.tip_carina_distance_m + self._bias_m + self._distance_noise_m
+            fields["carina_distance_m"] = max(0.0, by_eye)
         return Percept(**fields)  # type: ignore[arg-type]
 
-    def _by_eye(self) -> dict[str, object]:
-        """The unguided operator's own reading of the raw view (see the module docstring)."""
-        assert self._frames is not None and self._truth is not None
-        frame = self._frames.take()
-        if frame is not None:
-            gray = decode_gray(frame.data)
-            self._seen_lumen = None if gray is None else dark_lumen_offset(gray)
-            truth = self._truth.get()
-            if truth is not None:
-                noise = float(self._rng.normal(0.0, self.config.unguided_noise_sd_m))
-                self._seen_distance_m = max(0.0, truth.tip_carina_distance_m + self._bias_m + noise)
-        return {"misalignment_px": self._seen_lumen, "carina_distance_m": self._seen_distance_m}
+    def _glance(self, now_mono_ns: int) -> None:
+        """A new look at the view every ``glance_s``: new reading errors."""
+        c = self.config
+        if self._glance_ns is not None and now_mono_ns - self._glance_ns < c.glance_s * 1e9:
+            return
+        self._glance_ns = now_mono_ns
+        self._own_noise_px = self._rng.normal(0.0, c.own_noise_px, size=2)
+        self._distance_noise_m = float(self._rng.normal(0.0, c.unguided_noise_sd_m))
 
     @property
     def corrective_withdrawals(self) -> int:

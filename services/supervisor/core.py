@@ -25,9 +25,12 @@ The gate (:data:`PERMITS`, checks in this order; the first that fails decides)
     4. range: values beyond the plausible range (``refuse_above_*``) are refused, not clamped;
     5. phase: :data:`PERMITS` says what each phase allows;
     6. freshness and interlocks: stale backbone → tendons held, insertion stopped; stale or
-       missing assessment, low confidence, Zone III or cue Withdraw → no advancement; the ET
-       tube advances only in railroading, Zone II, with the FOB held (insertion axis fresh
-       and still); the MPC unavailable → the fallback (below);
+       missing assessment, Zone III or cue Withdraw → no advancement; a fresh assessment
+       that is unsure (low confidence) or not cue Advance → the FOB only creeps
+       (``axes.unsure_speed_scale`` of its limit: through the pharynx no carina is in view
+       and an operator must still get round the bend); the ET tube advances only on a
+       confident assessment, in railroading, Zone II, with the FOB held (insertion axis
+       fresh and still); the MPC unavailable → the fallback (below);
     7. limits: clamped to the phase's limits (config), verdict ``clamped``.
 
 Fallback without the MPC (dead, diagnostics stale, or status failed/fallback)
@@ -189,6 +192,12 @@ class AxisLimits(_Section):
     fob_speed_m_s: float = Field(default=0.01, gt=0.0, le=0.1)
     et_speed_m_s: float = Field(default=0.01, gt=0.0, le=0.1)
     fallback_speed_scale: float = Field(default=0.5, gt=0.0, le=1.0, description="without MPC")
+    unsure_speed_scale: float = Field(
+        default=0.3,
+        ge=0.0,
+        le=1.0,
+        description="FOB advance on a fresh assessment that is unsure or not Advance (0: none)",
+    )
     refuse_above_m_s: float = Field(default=0.1, gt=0.0, le=1.0)
     fob_range_m: tuple[float, float] = (0.0, 0.28)
     et_range_m: tuple[float, float] = (0.0, 0.23)
@@ -435,6 +444,27 @@ class SupervisorCore:
 
     def fresh(self, stream: Stream, now: Now) -> bool:
         return self.streams[stream].fresh(now.mono_ns)
+
+    def fresh_assessment(self, now: Now) -> m.AirwayAssessment | None:
+        """The assessment if it is fresh and its publisher alive, confident or not."""
+        a = self.assessment
+        if (
+            a is None
+            or not self.fresh(Stream.ASSESSMENT, now)
+            or self.settings.perception_service in self.presence.missing()
+        ):
+            return None
+        return a
+
+    def _unsure(self, now: Now) -> str | None:
+        """Why a FOB advance may only creep (None: full speed): perception is fresh but not
+        confident, or its cue is not Advance (the pharynx, where no carina is in view)."""
+        g = self.guidance(now)
+        if g is None:
+            return "perception unsure"
+        if g.cue is not m.Cue.ADVANCE:
+            return f"cue {g.cue.value}"
+        return None
 
     def guidance(self, now: Now) -> m.AirwayAssessment | None:
         """The assessment if it is fresh, confident and its publisher alive; else None."""
@@ -823,6 +853,7 @@ class SupervisorCore:
             return refuse(f"{name} not permitted in {self.phase.value}")
         limit = ax.fob_speed_m_s if fob else ax.et_speed_m_s
         reasons: list[str] = []
+        slower = ""  # why the limit is lower than usual, said when it clamps
         if fob:
             if not self.fresh(Stream.BACKBONE, now):
                 return refuse("backbone stale: insertion held (stop only)")
@@ -835,16 +866,22 @@ class SupervisorCore:
             why = self._no_advance(fob, now)
             if why is not None:
                 return refuse(why)
+            creep = self._unsure(now) if fob else None
+            if creep is not None:
+                limit *= ax.unsure_speed_scale
+                slower = f"{creep}: creeping at {ax.unsure_speed_scale:.0%} speed"
         if msg.mode is m.AxisMode.VELOCITY:
             v = float(msg.velocity_m_s or 0.0)
             if abs(v) > limit:
                 fields["velocity_m_s"] = math.copysign(limit, v)
+                reasons += [r for r in (slower,) if r]
                 reasons.append(f"speed clamped to {limit:.4f} m/s")
         else:  # position: the speed is a limit; none given → ours, not the driver's default
             cap = msg.velocity_m_s
             if cap is None or abs(cap) > limit:
                 fields["velocity_m_s"] = limit
                 if cap is not None:
+                    reasons += [r for r in (slower,) if r]
                     reasons.append(f"speed limit clamped to {limit:.4f} m/s")
         return self._done(Request.LINEAR, h, reasons, fields)
 
@@ -865,18 +902,22 @@ class SupervisorCore:
         lost = self.steering_lost()
         if fob and lost is not None:
             return f"{lost}: steering lost, no advancement"
+        fresh = self.fresh_assessment(now)
+        if fresh is None:
+            return "no fresh assessment: no advancement"
+        if fresh.zone is m.Zone.III or fresh.cue is m.Cue.WITHDRAW:
+            return f"zone {fresh.zone.value}, cue {fresh.cue.value}: withdraw, no advancement"
+        if fob:
+            if self._unsure(now) is not None and self.settings.axes.unsure_speed_scale <= 0:
+                return "perception unsure: the FOB advances only on a confident cue advance"
+            return None
         g = self.guidance(now)
         if g is None:
-            return "no fresh confident assessment: no advancement"
-        if g.zone is m.Zone.III or g.cue is m.Cue.WITHDRAW:
-            return f"zone {g.zone.value}, cue {g.cue.value}: withdraw, no advancement"
-        if fob and g.cue is not m.Cue.ADVANCE:
-            return f"cue {g.cue.value}: the FOB advances only on cue advance"
-        if not fob:
-            if g.zone is not m.Zone.II:
-                return f"zone {g.zone.value}: the ET tube advances only in Zone II"
-            if not self.fob_held(now):
-                return "the ET tube advances only with the FOB held"
+            return "no fresh confident assessment: the ET tube does not advance"
+        if g.zone is not m.Zone.II:
+            return f"zone {g.zone.value}: the ET tube advances only in Zone II"
+        if not self.fob_held(now):
+            return "the ET tube advances only with the FOB held"
         return None
 
     def _arm_velocity(self, msg: m.ArmVelocityCommand, stop_only: bool, refuse: Refuse) -> Decision:

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 from typing import Any
 
+import numpy as np
 import pytest
 
 from bris.schemas.messages import Cue, Phase, Zone
@@ -16,6 +18,7 @@ from bris.services.sim_operator.core import (
     SimulatedOperator,
     hat_from_misalignment,
 )
+from bris.services.sim_operator.service import project
 
 DT = 0.01  # the joystick's 100 Hz
 QUIET = {"stick_noise": 0.0, "tremor_amplitude": 0.0, "reaction_jitter_s": 0.0}
@@ -117,11 +120,23 @@ def test_a_withdraw_cue_is_one_corrective_withdrawal_until_cleared() -> None:
     assert run.op.corrective_withdrawals == 2
 
 
-def test_without_a_distance_it_advances_only_on_advance() -> None:
-    run = Run(reaction_time_s=0.0)
-    assert run.hold(allowing(Phase.NAVIGATION, cue=Cue.ADVANCE), 0.1)[-1].axes[1] > 0.5
-    assert run.hold(allowing(Phase.NAVIGATION, cue=Cue.MAINTAIN), 0.1)[-1].axes[1] == 0.0
-    assert run.hold(allowing(Phase.NAVIGATION), 0.1)[-1].axes[1] == 0.0
+def test_without_a_distance_it_advances_on_advance_and_else_creeps() -> None:
+    run = Run(reaction_time_s=0.0, advance_stick=0.8, approach_stick=0.3)
+    assert run.hold(allowing(Phase.NAVIGATION, cue=Cue.ADVANCE), 0.1)[-1].axes[1] == 0.8
+    assert run.hold(allowing(Phase.NAVIGATION, cue=Cue.MAINTAIN), 0.1)[-1].axes[1] == 0.3
+    unsure = allowing(Phase.NAVIGATION, cue=Cue.NONE, own_misalignment_px=(0.0, 0.0))
+    assert run.hold(unsure, 0.1)[-1].axes[1] == 0.3
+
+
+def test_it_steers_by_the_arrow_while_guidance_is_reliable_else_by_its_own_reading() -> None:
+    run = Run(reaction_time_s=0.0, steer_deadband_px=10.0, own_deadband_px=18.0)
+    both = {"misalignment_px": (40.0, 0.0), "own_misalignment_px": (-40.0, 0.0)}
+    guided = allowing(Phase.NAVIGATION, cue=Cue.ADVANCE, **both)
+    assert run.hold(guided, 0.1)[-1].hat == (1, 0)  # the arrow
+    unsure = allowing(Phase.NAVIGATION, cue=Cue.NONE, **both)
+    assert run.hold(unsure, 0.1)[-1].hat == (-1, 0)  # its own reading
+    small = allowing(Phase.NAVIGATION, misalignment_px=None, own_misalignment_px=(15.0, 0.0))
+    assert run.hold(small, 0.1)[-1].hat == (0, 0)  # by eye, a wider deadband
 
 
 def test_a_lost_view_backs_off_steering_the_way_the_lumen_was() -> None:
@@ -153,3 +168,20 @@ def test_noise_is_seeded() -> None:
     c = [x.axes for x in Run(seed=4, **profile).hold(percept, 1.0)]
     assert a == b and a != c
     assert all(-1.0 <= v <= 1.0 for axes in a for v in axes)
+
+
+@pytest.mark.parametrize(
+    ("direction", "expected"),
+    [
+        ((0.0, 0.0, 1.0), (0.0, 0.0)),
+        ((1.0, 0.0, 1.0), (128.0 / math.tan(math.radians(50.0)), 0.0)),  # 45° right
+        ((0.0, -0.2, 1.0), (0.0, -0.2 * 128.0 / math.tan(math.radians(50.0)))),  # up
+        ((1.0, 0.0, 0.1), (128.0, 0.0)),  # off the image: on its edge
+        ((0.0, 1.0, -1.0), (0.0, 128.0)),  # behind the camera: on the edge toward it
+    ],
+)
+def test_a_direction_projects_into_the_fob_view(
+    direction: tuple[float, float, float], expected: tuple[float, float]
+) -> None:
+    u, v = project(np.array(direction), 256, 100.0)
+    assert u == pytest.approx(expected[0]) and v == pytest.approx(expected[1])

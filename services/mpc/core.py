@@ -1,0 +1,289 @@
+"""The mpc service's pure core: the latest sensors and reference in → one command out.
+
+No bus, no clock, no threads. Each period the shell calls :meth:`MpcCore.solve` (times it)
+and then :meth:`MpcCore.finish` with the time the solve took; ``finish`` decides what goes
+out. In lockstep (``bris mpc track``) the same two calls run against the simulator.
+
+What goes out, and when (the fallback policy, also in docs/control.md):
+
+- **active** — a fresh TipReference (within ``reference_stale_s``), the model loaded, the
+  backbone history full and backbone and tip state fresh (``sensor_stale_s``): the RTI
+  solves, its first input is the command (status ``ok``);
+- **fallback** — the reference is fresh but the model is missing, the sensors are stale or
+  the history is short (``fallback``), the QP failed (``failed``), or the solve overran its
+  deadline ``deadline_s`` (``deadline_miss``; its result is discarded, the warm start is
+  kept): the command is the last one sent, decaying toward the rest input — every tendon to
+  the pretension at ``fallback_tendon_rate_nm_s``, the insertion velocity to 0 at
+  ``fallback_insertion_decel_m_s2`` — never a jump;
+- **released** — no fresh reference (teleop in baseline mode, or gone): the same decay
+  until the rest input is reached, then one insertion STOP and silence, so the MPC never
+  competes with teleop's own tendon requests; re-engaging then starts from the measured
+  tendon torques (``seed_command``), the solver cold. Diagnostics go out every period.
+
+The supervisor approves or refuses every command; these are requests only.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from bris.schemas.messages import MpcStatus
+from bris.services.dynamics.export import HISTORY_FRAMES, Encoder, ResidualMlp
+from bris.services.mpc.model import NumpyModel
+from bris.services.mpc.problem import Lumen, LumenStages, MpcConfig, Reference, lumen_stages
+from bris.services.mpc.reference import CAMERA_FRAME, RIG_FRAME, ReferenceTracker, camera_rotation
+from bris.services.mpc.rti import RtiResult, RtiSolver
+
+
+class ControllerConfig(BaseModel):
+    """The service's ``control.*`` settings."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    mpc: MpcConfig = Field(default_factory=MpcConfig)
+    deadline_s: float = Field(default=0.01, gt=0.0, le=0.1, description="solve budget")
+    sensor_stale_s: float = Field(default=0.1, gt=0.0, le=2.0)
+    reference_stale_s: float = Field(default=0.1, gt=0.0, le=2.0)
+    fallback_tendon_rate_nm_s: float = Field(default=0.5, gt=0.0, le=10.0)
+    fallback_insertion_decel_m_s2: float = Field(default=0.2, gt=0.0, le=10.0)
+    leash_m: float = Field(default=0.003, gt=0.0, le=0.05, description="reference anchor")
+    camera_base_up: tuple[float, float, float] = Field(
+        default=(0.0, 0.0, -1.0),
+        description="image-up at the proximal end of the sensed segment, rig frame",
+    )
+
+
+@dataclass(frozen=True)
+class LoadedModel:
+    encoder: Encoder
+    mlp: ResidualMlp
+
+
+@dataclass(frozen=True)
+class TipReferenceInput:
+    """The fields of one TipReference the core reads."""
+
+    mode: Literal["position", "velocity"]
+    position_m: np.ndarray | None
+    velocity_m_s: np.ndarray | None
+    frame_id: str
+
+
+@dataclass(frozen=True)
+class Proposal:
+    """What :meth:`MpcCore.solve` found; :meth:`MpcCore.finish` turns it into the output."""
+
+    reason: MpcStatus | None  # None: a solve ran; else why not
+    result: RtiResult | None
+    active: bool  # a fresh reference
+
+
+@dataclass(frozen=True)
+class Output:
+    tendon_torque_nm: tuple[float, float, float, float] | None  # None: publish nothing
+    insertion_m_s: float | None
+    insertion_stop: bool  # one STOP of the insertion axis (release)
+    status: MpcStatus
+    cost: float
+    iterations: int
+    solve_time_s: float
+    deadline_misses: int
+    horizon: int
+
+
+@dataclass
+class _Stamped:
+    value: np.ndarray
+    recv_ns: int
+
+
+@dataclass
+class MpcCore:
+    config: ControllerConfig
+    model: LoadedModel | None
+    lumen: Lumen | None = None
+    deadline_misses: int = 0
+    _history: deque[np.ndarray] = field(default_factory=lambda: deque(maxlen=HISTORY_FRAMES))
+    _backbone: _Stamped | None = None
+    _tip: _Stamped | None = None
+    _reference: TipReferenceInput | None = None
+    _reference_ns: int | None = None
+    _u_last: np.ndarray | None = None
+    _released: bool = True
+    _solver: RtiSolver | None = None
+    _numpy_model: NumpyModel | None = None
+
+    def __post_init__(self) -> None:
+        mpc = self.config.mpc
+        self._tracker = ReferenceTracker(mpc.horizon, mpc.dt_s, self.config.leash_m)
+        if self.model is not None:
+            self._numpy_model = NumpyModel(self.model.mlp)
+            self._solver = RtiSolver(self._numpy_model, mpc)
+
+    # ------------------------------------------------------------------ inputs
+    def on_backbone(self, points_m: np.ndarray, recv_ns: int) -> None:
+        points = np.asarray(points_m, dtype=float)
+        self._history.append(points)
+        self._backbone = _Stamped(points, recv_ns)
+
+    def on_tip(self, position_m: np.ndarray, velocity_m_s: np.ndarray, recv_ns: int) -> None:
+        self._tip = _Stamped(np.concatenate([position_m, velocity_m_s]).astype(float), recv_ns)
+
+    def on_reference(self, reference: TipReferenceInput, recv_ns: int) -> None:
+        if reference.frame_id not in (RIG_FRAME, CAMERA_FRAME):
+            raise ValueError(
+                f"tip reference frame {reference.frame_id!r}: expected {RIG_FRAME!r} or "
+                f"{CAMERA_FRAME!r}"
+            )
+        self._reference, self._reference_ns = reference, recv_ns
+
+    def seed_command(self, tendon_torque_nm: np.ndarray) -> None:
+        """The tendons' measured torques, where the first fallback decays from."""
+        if self._u_last is None:
+            t = np.clip(np.asarray(tendon_torque_nm, dtype=float), 0.0, None)
+            self._u_last = np.concatenate([t, [0.0]])
+
+    # ------------------------------------------------------------------ the period
+    def _fresh(self, stamp_ns: int | None, now_ns: int, limit_s: float) -> bool:
+        return stamp_ns is not None and now_ns - stamp_ns <= round(limit_s * 1e9)
+
+    def solve(self, now_ns: int, preview: Reference | None = None) -> Proposal:
+        """One period's solve. ``preview``: a reference trajectory over the horizon given
+        directly (lockstep experiments), instead of the operator's TipReference."""
+        cfg = self.config
+        active = preview is not None or (
+            self._reference is not None
+            and self._fresh(self._reference_ns, now_ns, cfg.reference_stale_s)
+        )
+        if not active:
+            self._tracker.reset()
+            return Proposal(MpcStatus.FALLBACK, None, False)
+        if self._solver is None or self.model is None or self._numpy_model is None:
+            return Proposal(MpcStatus.FALLBACK, None, True)
+        tip, backbone = self._tip, self._backbone
+        if (
+            tip is None
+            or backbone is None
+            or len(self._history) < HISTORY_FRAMES
+            or not self._fresh(tip.recv_ns, now_ns, cfg.sensor_stale_s)
+            or not self._fresh(backbone.recv_ns, now_ns, cfg.sensor_stale_s)
+        ):
+            return Proposal(MpcStatus.FALLBACK, None, True)
+        z = np.asarray(self.model.encoder(np.stack(self._history)), dtype=float).reshape(-1)
+        self._numpy_model.set_latent(z)
+        x0 = tip.value
+        if preview is not None:
+            ref = preview
+        else:
+            assert self._reference is not None
+            ref = self.reference(self._reference, x0, backbone.value)
+        lumen = self.lumen_for(x0)
+        u_prev = self._u_last if self._u_last is not None else self.config.mpc.u_rest()
+        result = self._solver.solve(x0, u_prev, ref, lumen)
+        return Proposal(None, result, True)
+
+    def reference(
+        self, reference: TipReferenceInput, x0: np.ndarray, backbone_m: np.ndarray
+    ) -> Reference:
+        if reference.mode == "position":
+            assert reference.position_m is not None
+            return self._tracker.position(reference.position_m)
+        assert reference.velocity_m_s is not None
+        v = np.asarray(reference.velocity_m_s, dtype=float)
+        if reference.frame_id == CAMERA_FRAME:
+            v = camera_rotation(backbone_m, np.array(self.config.camera_base_up)) @ v
+        return self._tracker.velocity(v, x0[:3])
+
+    def lumen_for(self, x0: np.ndarray) -> LumenStages | None:
+        """The lumen data per stage, from the last prediction (or the tip, the first time)."""
+        if self.lumen is None or self._solver is None:
+            return None
+        traj = self._solver.trajectory
+        n = self.config.mpc.horizon
+        if traj is None:
+            pred = np.tile(x0[:3], (n, 1))
+        else:  # the last prediction, shifted to this period's stages 1..N
+            pred = np.vstack([traj[0][2:, :3], traj[0][-1:, :3]])
+        return lumen_stages(self.lumen, pred, self.config.mpc.limits.lumen_margin_m)
+
+    def finish(self, proposal: Proposal, solve_time_s: float) -> Output:
+        cfg = self.config
+        status = proposal.reason
+        cost, iterations = 0.0, 0
+        command: np.ndarray | None = None
+        result = proposal.result
+        if result is not None:
+            iterations, cost = result.qp_iterations, result.model_cost
+            if solve_time_s > cfg.deadline_s:
+                status = MpcStatus.DEADLINE_MISS
+                self.deadline_misses += 1
+            elif not result.solved:
+                status = MpcStatus.FAILED
+            else:
+                status = MpcStatus.OK
+                command = result.u[0].copy()
+        assert status is not None
+        diag = (status, cost, iterations, solve_time_s)
+        if command is not None:
+            self._released = False
+            self._u_last = command
+            return self._out(command, False, diag)
+        if not proposal.active and self._released:
+            return self._out(None, False, diag)  # nothing of ours is in force: stay silent
+        command = self._decay()
+        self._u_last = command
+        if proposal.active:
+            self._released = False
+            return self._out(command, False, diag)
+        if np.array_equal(command, self.config.mpc.u_rest()):  # released and at rest
+            self._released = True
+            # forget our command and plan: re-engaging starts from the measured torques
+            # (``seed_command``: someone else may have steered meanwhile), solver cold
+            self._u_last = None
+            if self._solver is not None:
+                self._solver.reset()
+            return self._out(command, True, diag)
+        return self._out(command, False, diag)
+
+    def _decay(self) -> np.ndarray:
+        """The last command one period closer to the rest input (from rest if none yet)."""
+        cfg, mpc = self.config, self.config.mpc
+        rest = mpc.u_rest()
+        last = rest if self._u_last is None else self._u_last
+        step = np.array(
+            [cfg.fallback_tendon_rate_nm_s * mpc.dt_s] * 4
+            + [cfg.fallback_insertion_decel_m_s2 * mpc.dt_s]
+        )
+        out: np.ndarray = last + np.clip(rest - last, -step, step)
+        return out
+
+    def _out(
+        self,
+        command: np.ndarray | None,
+        stop: bool,
+        diag: tuple[MpcStatus, float, int, float],
+    ) -> Output:
+        status, cost, iterations, solve_time_s = diag
+        tendons = None
+        insertion = None
+        if command is not None:
+            t = [max(0.0, float(c)) for c in command[:4]]
+            tendons = (t[0], t[1], t[2], t[3])
+            insertion = None if stop else float(command[4])
+        return Output(
+            tendon_torque_nm=tendons,
+            insertion_m_s=insertion,
+            insertion_stop=stop,
+            status=status,
+            cost=cost if math.isfinite(cost) else 0.0,
+            iterations=iterations,
+            solve_time_s=solve_time_s,
+            deadline_misses=self.deadline_misses,
+            horizon=self.config.mpc.horizon,
+        )

@@ -1,0 +1,110 @@
+"""From the operator's TipReference to a reference trajectory over the horizon, in the rig frame.
+
+Teleop sends velocity references in the FOB camera frame (x right, y down, z forward in the
+image). The MPC's model works in the rig frame, so the velocity is rotated by the camera's
+orientation, estimated from the shape sensor's backbone:
+
+- forward (camera z) is the tangent of the distal end of the backbone;
+- the roll cannot be read off points, but a FOB does not twist about its axis: a frame is
+  carried from the proximal end of the sensed segment, where the scope's orientation in the
+  rig is fixed by its mount (``base_up``, the image-up direction there), to the tip by
+  parallel transport (the rotation-minimising frame of the backbone curve).
+
+A velocity reference is integrated into a position anchor (``p* += v dt`` each period), so
+a centred hat (v = 0) holds the tip where the operator left it, against disturbances; the
+anchor is leashed to within ``leash_m`` of the tip (no wind-up while the tip is held by a
+wall). Stage k's reference is ``p*(t + k dt)`` and ``v``. A position reference (rig frame)
+holds ``p`` over the horizon with zero velocity.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from bris.services.mpc.problem import Reference
+
+CAMERA_FRAME = "fob_camera"
+RIG_FRAME = "rig"
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    norm = float(np.linalg.norm(v))
+    if norm < 1e-12:
+        raise ValueError("cannot normalise a zero vector")
+    out: np.ndarray = v / norm
+    return out
+
+
+def camera_rotation(
+    backbone_m: np.ndarray, base_up: np.ndarray, tail_points: int = 3
+) -> np.ndarray:
+    """``R`` (3×3, columns = camera x right, y down, z forward in the rig frame).
+
+    ``base_up``: image-up at the proximal end (any vector not along the scope there)."""
+    pts = np.asarray(backbone_m, dtype=float)
+    if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < tail_points + 1:
+        raise ValueError("a backbone is an (n, 3) array of at least 4 points")
+    seg = np.diff(pts, axis=0)
+    norms = np.linalg.norm(seg, axis=1)
+    seg = seg[norms > 1e-9] / norms[norms > 1e-9, None]
+    if len(seg) < 2:
+        raise ValueError("backbone has no length")
+    t0 = seg[0]
+    up0 = _unit(base_up - float(base_up @ t0) * t0)
+    # rotate ``up`` by the minimal rotation taking each tangent onto the next (Rodrigues);
+    # plain floats: 47 small steps cost ≈ 50 µs this way, 7 ms through numpy calls
+    ux, uy, uz = (float(c) for c in up0)
+    tx, ty, tz = (float(c) for c in t0)
+    for nx, ny, nz in seg[1:].tolist():
+        ax, ay, az = ty * nz - tz * ny, tz * nx - tx * nz, tx * ny - ty * nx
+        sin = math.sqrt(ax * ax + ay * ay + az * az)
+        if sin > 1e-12:
+            cos = tx * nx + ty * ny + tz * nz
+            kx, ky, kz = ax / sin, ay / sin, az / sin
+            kxu = (ky * uz - kz * uy, kz * ux - kx * uz, kx * uy - ky * ux)
+            kdu = (kx * ux + ky * uy + kz * uz) * (1.0 - cos)
+            ux, uy, uz = (
+                ux * cos + kxu[0] * sin + kx * kdu,
+                uy * cos + kxu[1] * sin + ky * kdu,
+                uz * cos + kxu[2] * sin + kz * kdu,
+            )
+        tx, ty, tz = nx, ny, nz
+    up = np.array([ux, uy, uz])
+    forward = _unit(pts[-1] - pts[-1 - tail_points])
+    up = _unit(up - float(up @ forward) * forward)
+    down = -up
+    right = np.cross(down, forward)
+    return np.column_stack([right, down, forward])
+
+
+@dataclass
+class ReferenceTracker:
+    """Turns each period's TipReference into a :class:`Reference` over the horizon."""
+
+    horizon: int
+    dt_s: float
+    leash_m: float = 0.003
+    _anchor: np.ndarray | None = None
+
+    def reset(self) -> None:
+        self._anchor = None
+
+    def position(self, target_m: np.ndarray) -> Reference:
+        self._anchor = None
+        return Reference.hold(np.asarray(target_m, dtype=float), self.horizon)
+
+    def velocity(self, velocity_rig_m_s: np.ndarray, tip_m: np.ndarray) -> Reference:
+        v = np.asarray(velocity_rig_m_s, dtype=float)
+        if self._anchor is None:
+            self._anchor = np.asarray(tip_m, dtype=float).copy()
+        anchor = self._anchor + v * self.dt_s
+        gap = anchor - tip_m
+        dist = float(np.linalg.norm(gap))
+        if dist > self.leash_m:
+            anchor = tip_m + gap * (self.leash_m / dist)
+        self._anchor = anchor
+        k = np.arange(1, self.horizon + 1)[:, None] * self.dt_s
+        return Reference(anchor[None, :] + k * v[None, :], np.tile(v, (self.horizon, 1)))

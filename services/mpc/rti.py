@@ -1,0 +1,340 @@
+"""The real-time iteration: one Gauss–Newton SQP step per control period, shift-initialised.
+
+Each period (:class:`RtiSolver`): shift last period's state and input trajectories one stage
+(the last repeated) as the warm start, put the measured state first, linearise the learned
+model at every stage in one batch (:meth:`~bris.services.mpc.model.NumpyModel.linearise`;
+multiple shooting, so no sequential rollout), condense the states away (``x = c + G δu``)
+and solve the dense QP of the Gauss–Newton model of :mod:`bris.services.mpc.problem` with
+DAQP (dual active set, dense, in C); then take the full step. Decision variables are scaled
+(δu by the input's σ, slacks by their unit) so the QP is well conditioned.
+
+:func:`objective` is the exact (nonlinear, rolled-out) cost of an input sequence: what
+:mod:`bris.services.mpc.symbolic`'s IPOPT solve minimises too, so the two are comparable.
+"""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from bris.services.dynamics.export import INPUT_DIM, STATE_DIM
+from bris.services.mpc.model import Linearisation, NumpyModel
+from bris.services.mpc.problem import LumenStages, MpcConfig, Reference
+
+INF = 1e30
+#: DAQP ships no type information; its one entry point is ``solve``.
+daqp: Any = importlib.import_module("daqp")
+
+
+@dataclass(frozen=True)
+class Objective:
+    """The exact objective of one input sequence and its parts (optimal slacks)."""
+
+    total: float
+    tracking: float
+    effort: float
+    slack: float
+    states: np.ndarray  # (N + 1, 6)
+
+
+def objective(
+    model: NumpyModel,
+    config: MpcConfig,
+    x0: np.ndarray,
+    u: np.ndarray,
+    *,
+    u_prev: np.ndarray,
+    ref: Reference,
+    lumen: LumenStages | None,
+) -> Objective:
+    """The cost of ``u`` ``(N, 5)`` under the nonlinear model (slacks at their optimum)."""
+    w = config.weights
+    xs = model.rollout(x0, u)
+    sw = config.stage_weights()
+    ep = (xs[1:, :3] - ref.position_m) / w.position_m
+    ev = (xs[1:, 3:] - ref.velocity_m_s) / w.velocity_m_s
+    tracking = float(sw @ ((ep * ep).sum(axis=1) + (ev * ev).sum(axis=1)))
+    eu = (u - config.u_rest()) / config.u_sigma()
+    du = np.diff(np.vstack([u_prev, u]), axis=0) / config.du_sigma()
+    effort = float((eu * eu).sum() + (du * du).sum())
+    over = np.max(np.abs(xs[1:, 3:]), axis=1) - config.limits.tip_speed_m_s
+    slack = _penalty(np.maximum(over, 0.0) / w.slack_speed_m_s, config)
+    if lumen is not None:
+        off = xs[1:, :3] - lumen.centre_m
+        off -= (off * lumen.tangent).sum(axis=1, keepdims=True) * lumen.tangent
+        out = np.linalg.norm(off, axis=1) - lumen.radius_m
+        slack += _penalty(np.maximum(out, 0.0) / w.slack_m, config)
+    return Objective(tracking + effort + slack, tracking, effort, slack, xs)
+
+
+def _penalty(y: np.ndarray, config: MpcConfig) -> float:
+    w = config.weights
+    return float(w.slack_quadratic * (y * y).sum())
+
+
+@dataclass(frozen=True)
+class RtiResult:
+    u: np.ndarray  # (N, 5): the new input sequence; u[0] is applied
+    predicted: np.ndarray  # (N + 1, 6): the QP's predicted states (x[0] measured)
+    model_cost: float  # the Gauss–Newton model's cost at the solution (no extra rollout)
+    qp_status: int  # DAQP exit flag (≥ 1 solved)
+    qp_iterations: int
+    lumen_slack_m: np.ndarray  # (N,) the QP's lumen slacks (0 without a lumen)
+    speed_slack_m_s: np.ndarray  # (N,)
+
+    @property
+    def solved(self) -> bool:
+        return self.qp_status >= 1
+
+
+class RtiSolver:
+    """Multiple-shooting RTI, condensed, for one model and config; ``solve`` each period.
+
+    It keeps the state and input trajectories ``x̄``, ``ū`` between periods. Each period
+    shifts them one stage (the last repeated), puts the measured state at ``x̄[0]``,
+    linearises the model at all N stages in one batch (no sequential rollout: the
+    shooting defects ``f(x̄[k], ū[k]) − x̄[k+1]`` enter the condensed prediction), solves
+    one QP and takes the full step: ``ū += δu``, ``x̄`` = the QP's prediction.
+    """
+
+    def __init__(self, model: NumpyModel, config: MpcConfig) -> None:
+        self.model = model
+        self.config = config
+        self._qp = QpBuilder(config)
+        self._u: np.ndarray | None = None
+        self._x: np.ndarray | None = None
+        self._d = np.zeros(STATE_DIM)
+
+    def reset(self) -> None:
+        self._u = None
+        self._x = None
+        self._d = np.zeros(STATE_DIM)
+
+    @property
+    def disturbance(self) -> np.ndarray:
+        """The estimated per-step model error (offset-free tracking; 0 when off)."""
+        return self._d.copy()
+
+    def _update_disturbance(self, x0: np.ndarray) -> None:
+        """Integrate the one-step prediction error ``x0 − x̂(t | t−1)`` (the prediction has
+        ``d`` in it already, so the error is what ``d`` still misses) at ``disturbance_gain``."""
+        cfg = self.config
+        if cfg.disturbance_gain <= 0.0 or self._x is None:
+            return
+        self._d += cfg.disturbance_gain * (x0 - self._x[1])
+        top = cfg.disturbance_max_m
+        top_v = top / cfg.dt_s
+        self._d = np.clip(self._d, [-top] * 3 + [-top_v] * 3, [top] * 3 + [top_v] * 3)
+
+    @property
+    def trajectory(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """``(x̄, ū)`` after the last solve, or None before the first."""
+        if self._x is None or self._u is None:
+            return None
+        return self._x.copy(), self._u.copy()
+
+    def warm_start(self, x0: np.ndarray, u_prev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The shifted trajectories (or ``u_prev`` held and rolled out, the first time)."""
+        cfg = self.config
+        if self._u is None or self._x is None:
+            u = np.tile(np.clip(u_prev, cfg.u_lower(), cfg.u_upper()), (cfg.horizon, 1))
+            x = self.model.rollout(x0, u)
+        else:
+            u = np.vstack([self._u[1:], self._u[-1:]])
+            x = np.vstack([self._x[1:], self._x[-1:]])
+            x[0] = x0
+        return x, u
+
+    def solve(
+        self,
+        x0: np.ndarray,
+        u_prev: np.ndarray,
+        ref: Reference,
+        lumen: LumenStages | None = None,
+    ) -> RtiResult:
+        cfg = self.config
+        n, nu = cfg.horizon, INPUT_DIM
+        u_prev = np.clip(u_prev, cfg.u_lower(), cfg.u_upper())
+        self._update_disturbance(x0)
+        x_bar, u_bar = self.warm_start(x0, u_prev)
+        lin = self.model.linearise(x_bar[:-1], u_bar)
+        if self.config.disturbance_gain > 0.0:  # x[k+1] = f(x[k], z, u[k]) + d
+            lin = Linearisation(f=lin.f + self._d, a=lin.a, b=lin.b)
+        qp = self._qp.build(lin, x0, x_bar=x_bar, u_bar=u_bar, u_prev=u_prev, ref=ref, lumen=lumen)
+        y, fval, status, info = daqp.solve(qp.h, qp.f, qp.a, qp.upper, qp.lower)
+        iterations = int(info.get("iterations", 0)) if isinstance(info, dict) else 0
+        zeros = np.zeros(n)
+        if status < 1:  # no QP solution: keep the shifted warm start, report the failure
+            self._u, self._x = u_bar, np.vstack([x0, qp.c])
+            return RtiResult(u_bar, self._x, qp.cost0, int(status), iterations, zeros, zeros)
+        y = np.asarray(y)
+        du = (y[: n * nu] * qp.u_scale).reshape(n, nu)
+        u_new = np.clip(u_bar + du, cfg.u_lower(), cfg.u_upper())  # clip: QP tolerance only
+        x_new = np.vstack([x0, qp.c + (qp.g @ y[: n * nu]).reshape(n, -1)])
+        self._u, self._x = u_new, x_new
+        ws = cfg.weights
+        slack = y[n * nu :]
+        lumen_slack, speed_slack = zeros.copy(), zeros.copy()
+        nl = len(qp.lumen_stages)
+        lumen_slack[qp.lumen_stages] = np.maximum(slack[:nl], 0.0) * ws.slack_m
+        speed_slack[qp.speed_stages] = np.maximum(slack[nl:], 0.0) * ws.slack_speed_m_s
+        return RtiResult(
+            u=u_new,
+            predicted=x_new,
+            model_cost=max(0.0, float(fval) + qp.cost0),
+            qp_status=int(status),
+            qp_iterations=iterations,
+            lumen_slack_m=lumen_slack,
+            speed_slack_m_s=speed_slack,
+        )
+
+
+@dataclass(frozen=True)
+class DenseQp:
+    """``min ½ yᵀHy + fᵀy`` s.t. ``lower ≤ [y; A y] ≤ upper`` (DAQP's layout), and the
+    condensed prediction ``x[1..N] = c + G y_u`` it came from."""
+
+    h: np.ndarray
+    f: np.ndarray
+    a: np.ndarray
+    upper: np.ndarray
+    lower: np.ndarray
+    u_scale: np.ndarray  # (N·5,): δu = u_scale · y_u
+    c: np.ndarray  # (N, 6)
+    g: np.ndarray  # (N·6, N·5)
+    cost0: float  # the Gauss–Newton cost at y = 0
+    lumen_stages: np.ndarray  # stage index of each lumen slack variable
+    speed_stages: np.ndarray  # stage index of each speed slack variable
+
+
+class QpBuilder:
+    """The condensed Gauss–Newton QP; what does not change between periods is built once.
+
+    Variables ``y = [δu/σ_u (N·5), s_lumen/σ_s, s_speed/σ_sv]``; cost ``‖r̄ + J y‖² + ρ‖y_s‖²``
+    (the objective of :mod:`problem`, linearised); rows: rate limits (N·5), then tip speed
+    and lumen rows with a slack each stage that has any. A speed or lumen row enters only
+    where the prediction is within ``screen`` of its limit (``|v̄| ≥ screen · v_max``,
+    ``‖P(p̄ − c)‖ ≥ screen · r``): the rest cannot become active in one step of the size the
+    rate limits allow, and each row costs DAQP's set-up time. Without the linear penalty a
+    slack needs no bound (a negative one only tightens its row), so none sits on a bound
+    and costs the dual active set an iteration.
+    """
+
+    def __init__(self, cfg: MpcConfig, screen: float = 0.5) -> None:
+        w = cfg.weights
+        n, nu = cfg.horizon, INPUT_DIM
+        self.cfg = cfg
+        self.screen = screen
+        self.n, self.nuu = n, n * nu
+        nuu = self.nuu
+        self.u_scale = np.tile(cfg.u_sigma(), n)
+        self.du_sigma = np.tile(cfg.du_sigma(), n)
+        self.du_max = np.tile(cfg.du_max(), n)
+        self.diff = np.eye(nuu) - np.eye(nuu, k=-nu)  # u[k] − u[k−1]
+        self.j_rate = self.diff * self.u_scale[None, :] / self.du_sigma[:, None]
+        # effort (J = I) and smoothness parts of the Hessian do not depend on the state
+        self.h_uu = 2.0 * (np.eye(nuu) + self.j_rate.T @ self.j_rate)
+        self.a_rate = self.diff * self.u_scale[None, :]
+        sqrt_w = np.sqrt(cfg.stage_weights())
+        state_sigma = np.array([w.position_m] * 3 + [w.velocity_m_s] * 3)
+        self.rows_scale = (sqrt_w[:, None] / state_sigma[None, :]).reshape(-1)  # (N·6,)
+        self.u_lo, self.u_hi = cfg.u_lower(), cfg.u_upper()
+
+    def build(
+        self,
+        lin: Linearisation,
+        x0: np.ndarray,
+        *,
+        x_bar: np.ndarray,
+        u_bar: np.ndarray,
+        u_prev: np.ndarray,
+        ref: Reference,
+        lumen: LumenStages | None,
+    ) -> DenseQp:
+        cfg, w = self.cfg, self.cfg.weights
+        n, nuu = self.n, self.nuu
+        nu, nx = INPUT_DIM, STATE_DIM
+        # condensing: x[k+1] = f_k + A_k (x[k] − x̄[k]) + B_k δu[k], x[0] = x0 (measured)
+        c = np.empty((n, nx))
+        g = np.zeros((n, nx, nuu))
+        c[0] = lin.f[0] + lin.a[0] @ (x0 - x_bar[0])
+        g[0, :, :nu] = lin.b[0]
+        for k in range(1, n):
+            c[k] = lin.f[k] + lin.a[k] @ (c[k - 1] - x_bar[k])
+            g[k, :, : k * nu] = lin.a[k] @ g[k - 1, :, : k * nu]
+            g[k, :, k * nu : (k + 1) * nu] = lin.b[k]
+        g2 = g.reshape(n * nx, nuu) * self.u_scale[None, :]
+        x_ref = np.hstack([ref.position_m, ref.velocity_m_s]).reshape(-1)
+        r_track = (c.reshape(-1) - x_ref) * self.rows_scale
+        j_track = g2 * self.rows_scale[:, None]
+        r_effort = ((u_bar - cfg.u_rest()) / cfg.u_sigma()).reshape(-1)
+        rate_bar = np.diff(np.vstack([u_prev, u_bar]), axis=0).reshape(-1)
+        r_rate = rate_bar / self.du_sigma
+        f_u = 2.0 * (j_track.T @ r_track + r_effort + self.j_rate.T @ r_rate)
+        cost0 = float(r_track @ r_track + r_effort @ r_effort + r_rate @ r_rate)
+
+        # soft rows: tip speed per axis (both signs) and the lumen, screened
+        vmax = cfg.limits.tip_speed_m_s
+        v_bar = c[:, 3:]
+        near = np.abs(v_bar) >= self.screen * vmax  # (N, 3)
+        speed_stages = np.nonzero(near.any(axis=1))[0]
+        rows_a: list[np.ndarray] = []
+        rows_hi: list[np.ndarray] = []
+        slack_rows: list[tuple[list[int], float]] = []  # per slack: its soft rows, its unit
+        soft_rows = 0
+        lumen_stages = np.zeros(0, dtype=np.int64)
+        if lumen is not None:
+            off = c[:, :3] - lumen.centre_m
+            off -= (off * lumen.tangent).sum(axis=1, keepdims=True) * lumen.tangent
+            dist = np.linalg.norm(off, axis=1)
+            lumen_stages = np.nonzero((dist >= self.screen * lumen.radius_m) & (dist > 1e-9))[0]
+            # ‖P(p − c)‖ ≤ r + s linearised at p̄: nᵀ G y − σ_s y_s ≤ r − ‖P(p̄ − c)‖
+            for k in lumen_stages.tolist():
+                normal = off[k] / dist[k]
+                rows_a.append((normal @ g2[k * nx : k * nx + 3])[None, :])
+                rows_hi.append(np.array([lumen.radius_m[k] - dist[k]]))
+                slack_rows.append(([soft_rows], -w.slack_m))
+                soft_rows += 1
+        # |v_i| ≤ v_max + s: only the side the prediction is near (the other is ≥ 1.5 v_max
+        # away); one slack per stage for its axes
+        for k in speed_stages.tolist():
+            axes = np.nonzero(near[k])[0]
+            sign = np.sign(v_bar[k, axes])
+            rows_a.append(sign[:, None] * g2[k * nx + 3 + axes])
+            rows_hi.append(vmax - np.abs(v_bar[k, axes]))
+            slack_rows.append((list(range(soft_rows, soft_rows + len(axes))), -w.slack_speed_m_s))
+            soft_rows += len(axes)
+        n_slack = len(slack_rows)
+        nv = nuu + n_slack
+        h = np.zeros((nv, nv))
+        h[:nuu, :nuu] = self.h_uu + 2.0 * (j_track.T @ j_track)
+        h[nuu:, nuu:] = np.eye(n_slack) * (2.0 * w.slack_quadratic)
+        f = np.concatenate([f_u, np.zeros(n_slack)])
+        # simple bounds on δu only (the warm start is in bounds: 0 lies inside)
+        lo = np.minimum(((self.u_lo - u_bar) / cfg.u_sigma()).reshape(-1), 0.0)
+        hi = np.maximum(((self.u_hi - u_bar) / cfg.u_sigma()).reshape(-1), 0.0)
+        # rate limits; always feasible: u[k] = u_prev meets every bound and rate limit
+        a = np.zeros((nuu + soft_rows, nv))
+        a[:nuu, :nuu] = self.a_rate
+        if soft_rows:
+            a[nuu:, :nuu] = np.vstack(rows_a)
+            for j, (rows, unit) in enumerate(slack_rows):
+                a[nuu + np.array(rows), nuu + j] = unit
+        upper = np.concatenate([hi, self.du_max - rate_bar, *rows_hi])
+        lower = np.concatenate([lo, -self.du_max - rate_bar, np.full(soft_rows, -INF)])
+        return DenseQp(
+            h=h,
+            f=f,
+            a=a,
+            upper=upper,
+            lower=lower,
+            u_scale=self.u_scale,
+            c=c,
+            g=g2,
+            cost0=cost0,
+            lumen_stages=lumen_stages,
+            speed_stages=speed_stages,
+        )

@@ -1,0 +1,183 @@
+"""The mpc core: fallback (missing model, stale input, deadline), release, references."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from bris.schemas.messages import MpcStatus
+from bris.services.dynamics.export import random_residual_mlp
+from bris.services.mpc.core import (
+    ControllerConfig,
+    LoadedModel,
+    MpcCore,
+    Output,
+    TipReferenceInput,
+)
+from bris.services.mpc.loading import load_model
+from bris.services.mpc.reference import ReferenceTracker, camera_rotation
+from bris.services.synthetic.core import backbone_points, tip_state
+
+PERIOD_NS = 20_000_000
+
+
+def _zero_latent(history: np.ndarray) -> np.ndarray:
+    assert history.shape == (6, 48, 3)
+    return np.zeros(16)
+
+
+def _model() -> LoadedModel:
+    return LoadedModel(_zero_latent, random_residual_mlp(0))
+
+
+def _velocity_ref(v: tuple[float, float, float] = (0.0, -0.005, 0.0)) -> TipReferenceInput:
+    return TipReferenceInput("velocity", None, np.array(v), "fob_camera")
+
+
+def _feed(core: MpcCore, k: int, reference: bool = True) -> None:
+    now = k * PERIOD_NS
+    t_s = now / 1e9
+    core.on_backbone(backbone_points(t_s), now)
+    p, v = tip_state(t_s)
+    core.on_tip(p, v, now)
+    if reference:
+        core.on_reference(_velocity_ref(), now)
+
+
+def _period(core: MpcCore, k: int, solve_time_s: float = 0.0) -> Output:
+    return core.finish(core.solve(k * PERIOD_NS), solve_time_s)
+
+
+def test_active_with_a_model_after_six_frames() -> None:
+    core = MpcCore(ControllerConfig(), _model())
+    outs = []
+    for k in range(10):
+        _feed(core, k)
+        outs.append(_period(core, k))
+    assert [o.status for o in outs[:5]] == [MpcStatus.FALLBACK] * 5  # history filling
+    assert all(o.status is MpcStatus.OK for o in outs[5:])
+    last = outs[-1]
+    assert last.tendon_torque_nm is not None and last.insertion_m_s is not None
+    assert min(last.tendon_torque_nm) >= 0.0
+    assert last.iterations > 0 and last.cost >= 0.0 and last.horizon == 10
+
+
+def test_missing_model_decays_the_seed_to_pretension_without_a_jump() -> None:
+    cfg = ControllerConfig()
+    core = MpcCore(cfg, None)
+    core.seed_command(np.array([0.2, 0.0, 0.05, 0.1]))
+    rate = cfg.fallback_tendon_rate_nm_s * cfg.mpc.dt_s
+    previous = np.array([0.2, 0.0, 0.05, 0.1])
+    pretension = cfg.mpc.limits.pretension_nm
+    for k in range(40):
+        _feed(core, k)
+        out = _period(core, k)
+        assert out.status is MpcStatus.FALLBACK
+        assert out.tendon_torque_nm is not None
+        torque = np.array(out.tendon_torque_nm)
+        assert np.all(np.abs(torque - previous) <= rate + 1e-12)
+        previous = torque
+    np.testing.assert_allclose(previous, pretension)
+
+
+def test_missing_artifact_path_gives_no_model_and_a_reason(tmp_path: object) -> None:
+    loaded = load_model("/nonexistent/dynamics.npz")
+    assert loaded.model is None and "no dynamics artifact" in loaded.reason
+
+
+def test_deadline_miss_discards_the_solve_and_counts() -> None:
+    cfg = ControllerConfig()
+    core = MpcCore(cfg, _model())
+    for k in range(8):
+        _feed(core, k)
+        ok = _period(core, k)
+    assert ok.status is MpcStatus.OK and ok.tendon_torque_nm is not None
+    _feed(core, 8)
+    proposal = core.solve(8 * PERIOD_NS)
+    assert proposal.result is not None
+    late = core.finish(proposal, cfg.deadline_s * 2)
+    assert late.status is MpcStatus.DEADLINE_MISS and late.deadline_misses == 1
+    assert late.tendon_torque_nm is not None
+    step = cfg.fallback_tendon_rate_nm_s * cfg.mpc.dt_s
+    held = np.array(ok.tendon_torque_nm)
+    assert np.all(np.abs(np.array(late.tendon_torque_nm) - held) <= step + 1e-12)
+    assert late.tendon_torque_nm != tuple(float(x) for x in proposal.result.u[0][:4])
+
+
+def test_stale_sensors_fall_back() -> None:
+    core = MpcCore(ControllerConfig(), _model())
+    for k in range(8):
+        _feed(core, k)
+        _period(core, k)
+    # the reference keeps coming, the sensors stop
+    for k in range(8, 20):
+        core.on_reference(_velocity_ref(), k * PERIOD_NS)
+        out = _period(core, k)
+    assert out.status is MpcStatus.FALLBACK and out.tendon_torque_nm is not None
+
+
+def test_without_a_reference_it_decays_then_stops_once_then_stays_silent() -> None:
+    cfg = ControllerConfig()
+    core = MpcCore(cfg, _model())
+    for k in range(8):
+        _feed(core, k)
+        _period(core, k)
+    outs = []
+    for k in range(8, 80):
+        _feed(core, k, reference=False)
+        outs.append(_period(core, k))
+    stops = [o for o in outs if o.insertion_stop]
+    assert len(stops) == 1
+    first_stop = outs.index(stops[0])
+    assert all(o.tendon_torque_nm is not None for o in outs[: first_stop + 1])
+    assert all(
+        o.tendon_torque_nm is None and o.insertion_m_s is None for o in outs[first_stop + 1 :]
+    )
+    np.testing.assert_allclose(stops[0].tendon_torque_nm, [cfg.mpc.limits.pretension_nm] * 4)
+
+
+def test_a_reference_in_an_unknown_frame_is_refused() -> None:
+    core = MpcCore(ControllerConfig(), _model())
+    with pytest.raises(ValueError, match="frame"):
+        core.on_reference(TipReferenceInput("velocity", None, np.zeros(3), "world"), 0)
+
+
+def test_camera_rotation_of_a_straight_scope_and_the_teleop_convention() -> None:
+    # straight along -x with image-up -z at the base (the simulator's home pose)
+    pts = np.column_stack([np.linspace(0.11, 0.01, 48), np.zeros(48), np.zeros(48)])
+    rot = camera_rotation(pts, np.array([0.0, 0.0, -1.0]))
+    np.testing.assert_allclose(rot[:, 2], [-1.0, 0.0, 0.0], atol=1e-12)  # forward
+    np.testing.assert_allclose(rot[:, 1], [0.0, 0.0, 1.0], atol=1e-12)  # down = −up
+    np.testing.assert_allclose(np.linalg.det(rot), 1.0)
+    # hat up in teleop: camera velocity (0, −s, 0) → the tip moves image-up in the rig
+    np.testing.assert_allclose(rot @ np.array([0.0, -0.005, 0.0]), [0.0, 0.0, -0.005])
+
+
+def test_velocity_reference_integrates_and_is_leashed() -> None:
+    tracker = ReferenceTracker(horizon=10, dt_s=0.02, leash_m=0.003)
+    tip = np.zeros(3)
+    v = np.array([0.01, 0.0, 0.0])
+    for _ in range(100):  # the tip does not move: the anchor stops 3 mm ahead
+        ref = tracker.velocity(v, tip)
+    assert ref.position_m[0][0] == pytest.approx(0.003 + 0.0002)
+    np.testing.assert_allclose(ref.velocity_m_s, np.tile(v, (10, 1)))
+    held = tracker.velocity(np.zeros(3), np.array([0.001, 0.0, 0.0]))
+    np.testing.assert_allclose(held.position_m, np.tile([0.003, 0.0, 0.0], (10, 1)))
+
+
+def test_re_engaging_after_release_starts_from_the_measured_torques() -> None:
+    cfg = ControllerConfig()
+    core = MpcCore(cfg, None)  # fallback: the command is the decay, easy to predict
+    for k in range(3):
+        _feed(core, k)
+        _period(core, k)
+    for k in range(3, 10):  # released: decays to rest, STOP, silence
+        _feed(core, k, reference=False)
+        _period(core, k)
+    measured = np.array([0.15, 0.02, 0.02, 0.02])  # teleop steered meanwhile
+    core.seed_command(measured)
+    _feed(core, 10)
+    out = _period(core, 10)
+    assert out.tendon_torque_nm is not None
+    step = cfg.fallback_tendon_rate_nm_s * cfg.mpc.dt_s
+    np.testing.assert_allclose(out.tendon_torque_nm, [0.15 - step, 0.02, 0.02, 0.02])
