@@ -38,7 +38,7 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -90,6 +90,10 @@ class CarinaParams(_Params):
     min_area: float = Field(default=0.002, gt=0.0, lt=0.5, description="fraction of the stop")
     min_contrast: float = Field(default=0.12, gt=0.0, lt=1.0)
     full_contrast: float = Field(default=0.45, gt=0.0, le=1.0)
+    #: An anatomical prior: in adults the carina lies 23–27 cm past the incisors (the FOB
+    #: axis' zero), so a fork seen much nearer is the laryngopharynx — the larynx and the
+    #: oesophagus entrance side by side look like two openings with a ridge — not the carina.
+    min_incisors_to_carina_m: float = Field(default=0.18, ge=0.0, le=0.4)
 
 
 class ScaleParams(_Params):
@@ -556,6 +560,12 @@ class PerceptionCore:
         kappa = self.tracker.prior_kappa
         frame_distance = kappa * u
         distance: float | None
+        if (
+            carina.detected
+            and insertion_m is not None
+            and insertion_m + frame_distance < p.carina.min_incisors_to_carina_m
+        ):
+            carina = replace(carina, detected=False, confidence=0.0)  # not the carina: too near
         if carina.detected and insertion_m is not None:
             self.tracker.add(insertion_m, u, carina.confidence)
         fit = self.tracker.fit(insertion_m) if insertion_m is not None else None

@@ -316,6 +316,17 @@ def test_dead_reckoning_keeps_zone_iii_inside_a_bronchus() -> None:
     assert result.carina_distance_m == 0.0
 
 
+def test_a_fork_nearer_the_incisors_than_any_carina_is_not_the_carina() -> None:
+    """At 10 cm of insertion the laryngopharynx (larynx and oesophagus side by side) looks
+    like a carina 3 cm ahead; no adult carina is 13 cm past the incisors."""
+    fork = DepthMap(airway_depth(0.03, 0.009), metric=True)
+    near = PerceptionCore(PerceptionParams(), metric=True).assess(fork, (SIZE, SIZE), 0.10)
+    assert not near.carina_detected and near.carina_distance_m is None
+    assert near.zone is not Zone.II
+    deep = PerceptionCore(PerceptionParams(), metric=True).assess(fork, (SIZE, SIZE), 0.21)
+    assert deep.carina_detected and deep.carina_distance_m == pytest.approx(0.03, abs=0.002)
+
+
 def test_metric_backend_distance_is_the_ridge_depth() -> None:
     core = PerceptionCore(PerceptionParams(), metric=True)
     result = core.assess(DepthMap(airway_depth(0.03, 0.009), metric=True), (SIZE, SIZE), None)
