@@ -12,7 +12,8 @@ import json
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+
+from bris.shared.lazy import call as _call
 
 EPILOG = """\
 examples:
@@ -34,13 +35,6 @@ COMMAND_MODULES = (
     "bris.services.console.commands",
     "bris.services.trials.commands",
 )
-
-
-def _call(target: str, **kwargs: Any) -> int:
-    """Import ``module:function`` and call it; its return value is the exit code."""
-    module_name, _, function_name = target.partition(":")
-    function: Callable[..., int] = getattr(importlib.import_module(module_name), function_name)
-    return function(**kwargs)
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -114,16 +108,22 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser(
         "demo",
-        help="the main job: every service as its own process, recorded and verified",
-        description="Start every service as its own process on an embedded Zenoh (loopback), "
-        "record all traffic, stop cleanly, verify the MCAP and print a summary.",
+        help="the main job: one simulated intubation, every service its own process, recorded",
+        description="Start every service as its own process on an embedded Zenoh (loopback) "
+        "with the simulator and a simulated operator, run one procedure from approach to arm "
+        "retraction, record all traffic, stop cleanly, verify the MCAP and print a summary.",
     )
-    demo.add_argument("--duration", type=float, default=10.0, help="seconds to run (default 10)")
+    demo.add_argument("--duration", type=float, default=300.0, help="seconds at most (default 300)")
+    demo.add_argument("--airway", default="standard", help="standard, constrained or a spec file")
     demo.add_argument("--out", type=Path, default=Path("recordings"), help="output directory")
     demo.add_argument("--json", action="store_true", help="print one JSON summary on stdout")
     demo.set_defaults(
         handler=lambda a: _call(
-            "bris.shared.demo:main", duration_s=a.duration, out_dir=a.out, as_json=a.json
+            "bris.shared.demo:main",
+            duration_s=a.duration,
+            out_dir=a.out,
+            as_json=a.json,
+            airway=a.airway,
         )
     )
 

@@ -6,16 +6,9 @@ Only argparse at import time: ``bris --help`` imports every commands module.
 from __future__ import annotations
 
 import argparse
-import importlib
-from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
-
-def _call(target: str, **kwargs: Any) -> int:
-    module_name, _, function_name = target.partition(":")
-    function: Callable[..., int] = getattr(importlib.import_module(module_name), function_name)
-    return function(**kwargs)
+from bris.shared.lazy import call as _call
 
 
 def _collect(a: argparse.Namespace) -> int:

@@ -6,19 +6,12 @@ Only argparse at import time: ``bris --help`` imports every commands module.
 from __future__ import annotations
 
 import argparse
-import importlib
 import os
-from typing import Any
+
+from bris.shared.lazy import call as _call
 
 #: Set before numpy loads, so the bench measures one core: BLAS pools read these at import.
 SINGLE_THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
-
-
-def _call(target: str, **kwargs: Any) -> int:
-    module_name, _, function_name = target.partition(":")
-    function = getattr(importlib.import_module(module_name), function_name)
-    code: int = function(**kwargs)
-    return code
 
 
 def _bench(args: argparse.Namespace) -> int:

@@ -207,7 +207,12 @@ class SimulatedOperator:
         nxt = NEXT.get(phase)
         if done and nxt is not None and nxt in seen.allowed_next and self._requested != nxt:
             request, self._requested = nxt, nxt
-        action = self._act(now_s, (0.0, forward, 0.0), hat, self._held(now_s), request)
+        # While the arm moves to a waypoint the operator lets go of the stick (a touch would
+        # take over from the move).
+        hands_off = phase in (Phase.APPROACH, Phase.ARM_RETRACTION)
+        action = self._act(
+            now_s, (0.0, forward, 0.0), hat, self._held(now_s), request, hands_off=hands_off
+        )
         if started_withdrawal:
             self.corrective_withdrawals += 1
             action = Action(**{**action.__dict__, "withdrawal_started": True})
@@ -283,10 +288,14 @@ class SimulatedOperator:
         hat: Hat,
         press: int | None = None,
         request: Phase | None = None,
+        *,
+        hands_off: bool = False,
     ) -> Action:
         p = self.profile
         tremor = p.tremor_amplitude * math.sin(2 * math.pi * p.tremor_hz * now_s)
         noise = self._rng.normal(0.0, p.stick_noise, size=3) if p.stick_noise > 0 else (0, 0, 0)
+        if hands_off:
+            tremor, noise = 0.0, (0, 0, 0)
         noisy = tuple(
             max(-1.0, min(1.0, a + float(n) + tremor)) for a, n in zip(axes, noise, strict=True)
         )

@@ -6,14 +6,8 @@ Only argparse at import time: ``bris --help`` imports every commands module.
 from __future__ import annotations
 
 import argparse
-import importlib
-from typing import Any
 
-
-def _call(target: str, **kwargs: Any) -> int:
-    module_name, _, function_name = target.partition(":")
-    result: int = getattr(importlib.import_module(module_name), function_name)(**kwargs)
-    return result
+from bris.shared.lazy import call as _call
 
 
 def add_commands(

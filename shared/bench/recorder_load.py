@@ -162,6 +162,15 @@ def example_fields(topic: Topic[M], jpeg: bytes) -> dict[str, Any]:
             "contact_force_max_n": 0.1,
             "contact_force_total_n": 0.2,
         }
+    if model is m.SimContacts:
+        return {
+            "fob_count": 1,
+            "fob_force_max_n": 0.1,
+            "fob_force_total_n": 0.2,
+            "et_count": 0,
+            "et_force_max_n": 0.0,
+            "et_force_total_n": 0.0,
+        }
     raise KeyError(
         f"no example for {model.__name__} (topic {topic.path}): add one to "
         "bris.shared.bench.recorder_load.example_fields"

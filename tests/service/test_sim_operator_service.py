@@ -52,8 +52,14 @@ def test_operator_confirms_phases_and_advances_on_the_cue(launcher: Launcher) ->
         return tip is not None and tip.velocity_m_s is not None and tip.velocity_m_s[2] > 0.002
 
     wait_until(advancing, "teleop's tip reference moving forward on the operator's stick")
+
+    def pushing() -> bool:
+        state = sticks.get()
+        return advancing() and state is not None and state.axes[1] > 0.3
+
+    wait_until(pushing, "the operator's stick pushed forward")
     state = sticks.get()
-    assert state is not None and state.device == "sim-operator" and state.axes[1] > 0.3
+    assert state is not None and state.device == "sim-operator"
 
     # The assessment goes stale (perception gone): the operator stops advancing.
     def stopped() -> bool:

@@ -42,13 +42,21 @@ class Listen:
 
         bus.subscribe(topic, keep)
 
-    def find(self, topic: Topic[Any], match: Callable[[Any], bool]) -> Any:
+    def mark(self, topic: Topic[Any]) -> int:
+        """How many have come so far: wait(..., after=mark) looks only at later ones."""
         with self.lock:
-            return next((x for x in reversed(self.seen[topic.path]) if match(x)), None)
+            return len(self.seen[topic.path])
 
-    def wait(self, topic: Topic[Any], match: Callable[[Any], bool], what: str) -> Any:
-        wait_until(lambda: self.find(topic, match) is not None, what, 15.0)
-        return self.find(topic, match)
+    def find(self, topic: Topic[Any], match: Callable[[Any], bool], after: int = 0) -> Any:
+        with self.lock:
+            later = self.seen[topic.path][after:]
+            return next((x for x in reversed(later) if match(x)), None)
+
+    def wait(
+        self, topic: Topic[Any], match: Callable[[Any], bool], what: str, after: int = 0
+    ) -> Any:
+        wait_until(lambda: self.find(topic, match, after) is not None, what, 15.0)
+        return self.find(topic, match, after)
 
 
 def role_bus(launcher: Launcher, source: str) -> Bus:
@@ -142,7 +150,10 @@ def test_arms_on_liveliness_gates_requests_and_latches_the_estop(
     teleop.publisher(Topics.ESTOP).send(engaged=False, reason="not mine", operator="x")
     listen.wait(Topics.FAULT, lambda f: f.code == "estop_reset_refused", "reset refused")
     assert decision_for(move(0.01)).verdict is m.Verdict.REFUSED  # still latched
+    mark = listen.mark(Topics.SAFETY_STATE)  # states from before the e-stop do not count
     estop.send(engaged=False, reason="clear", operator="operator-b")
-    listen.wait(Topics.SAFETY_STATE, lambda s: s.level is m.SafetyLevel.ARMED, "re-armed")
+    listen.wait(
+        Topics.SAFETY_STATE, lambda s: s.level is m.SafetyLevel.ARMED, "re-armed", after=mark
+    )
     assert decision_for(move(0.01)).verdict is m.Verdict.APPROVED
     assert launcher.stop("supervisor") == 0

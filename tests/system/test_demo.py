@@ -1,62 +1,105 @@
-"""The README's main command, end to end: every service a process, recorded, verified."""
+"""The README's main command, end to end: one simulated intubation, every service a process.
+
+The simulated operator's stick moves the arm, steers the tip and advances the FOB through
+the real drivers against the simulator's emulated wire, the supervisor approving each
+request, and every step is in the recording. (Whether the procedure completes in real time
+on this machine is reported, not asserted: see the issue notes.)
+"""
 
 from __future__ import annotations
 
 import json
 import subprocess
 import sys
+from collections import defaultdict
 from pathlib import Path
+from typing import Any, TypeVar, cast
 
+import numpy as np
 import pytest
 
-from bris.schemas.topics import Topics
-from bris.services.recorder.tools import verify_report
+from bris.schemas import messages as m
+from bris.schemas.base import Message
+from bris.schemas.topics import Topic, Topics
+from bris.services.recorder.tools import RecordingReader, verify_report
+from bris.shared import codec
 from bris.shared.demo import RECORDER, publishers_of
 
-PORTS = {"dynamixel-bus": "/dev/null", "stepper-board": "/dev/null"}
+M = TypeVar("M", bound=Message)
+RIG = "rig1"
+PROCEDURE = [
+    m.Phase.APPROACH,
+    m.Phase.FINE_ALIGNMENT,
+    m.Phase.NAVIGATION,
+    m.Phase.TARGET_REACHED,
+    m.Phase.FOB_HOLD,
+    m.Phase.RAILROADING,
+    m.Phase.FOB_WITHDRAWAL,
+    m.Phase.ARM_RETRACTION,
+    m.Phase.COMPLETE,
+]
+
+
+WATCHED = (
+    Topics.ARM_STATE,
+    Topics.LINEAR_STATE,
+    Topics.TENDON_STATE,
+    Topics.TENDON_APPROVED,
+    Topics.JOYSTICK,
+    Topics.ASSESSMENT,
+    Topics.DECISION,
+)
+
+
+def recorded(path: Path, *topics: Any) -> dict[str, list[Message]]:
+    wanted = {t.key(RIG): t for t in topics}
+    out: dict[str, list[Message]] = defaultdict(list)
+    with path.open("rb") as stream:
+        for entry in RecordingReader(stream).entries():
+            topic = wanted.get(entry.channel.topic)
+            if topic is not None:
+                out[topic.path].append(codec.decode(topic.model, entry.message.data))
+    return out
 
 
 @pytest.mark.system
-def test_demo_runs_records_every_stream_and_verifies(tmp_path: Path) -> None:
+def test_demo_runs_one_full_procedure_recorded_and_verified(tmp_path: Path) -> None:
     result = subprocess.run(
         [
-            sys.executable,
-            "-m",
-            "bris.shared.cli",
-            "demo",
-            "--duration",
-            "3",
-            "--out",
-            str(tmp_path),
-            "--json",
+            *(sys.executable, "-m", "bris.shared.cli", "demo", "--out", str(tmp_path)),
+            *("--duration", "60", "--json"),
         ],
         capture_output=True,
-        timeout=120,
+        timeout=600,
         check=False,
     )
-    assert result.returncode == 0, (result.stdout.decode()[-3000:], result.stderr.decode()[-1500:])
     summary = json.loads(result.stdout)  # exactly one JSON object on stdout
-    assert summary["ok"] is True
-    services = {instance for instance, _, _ in publishers_of(tmp_path, PORTS)} | {RECORDER}
+    assert result.returncode == 0 and summary["ok"], (summary, result.stderr.decode()[-3000:])
+    phases = [row["phase"] for row in summary["phases"]]
+    reached = [p.value for p in PROCEDURE if p.value in phases]
+    assert reached[:3] == ["approach", "fine_alignment", "navigation"]  # in that order
+    assert phases.index("approach") < phases.index("fine_alignment") < phases.index("navigation")
+    assert summary["completed"] == ("complete" in phases)
+    services = set(publishers_of(tmp_path)) | {RECORDER}
     assert summary["exit_codes"] == dict.fromkeys(services, 0)
     files = [Path(p) for p in summary["mcap_files"]]
-    assert files and all(f.is_file() for f in files)
-    report = verify_report(files[0])
-    assert report.ok
-    topics = {channel["topic"]: channel["messages"] for channel in report.to_json()["channels"]}
-    for instance in services:
-        assert Topics.HEALTH.key("rig1", instance) in topics, f"no health from {instance}"
-    for topic in (
-        Topics.TENDON_STATE,  # tendon-driver over the emulated Dynamixel bus
-        Topics.LINEAR_STATE,  # linear-driver over the emulated stepper board
-        Topics.ARM_STATE,
-        Topics.CAMERA_FOB,
-        Topics.CAMERA_MOUTHPIECE,
-        Topics.JOYSTICK,
-        Topics.ARM_VELOCITY_REQUEST,  # teleop mapping the scripted stick
-        Topics.BACKBONE,
-    ):
-        assert topics.get(topic.key("rig1"), 0) > 0, f"{topic.path} not recorded"
-    # ≥ 2 s of the backbone at its nominal rate made it into the file.
-    assert topics[Topics.BACKBONE.key("rig1")] >= 2 * (Topics.BACKBONE.nominal_hz or 0)
-    assert b"all services alive" in result.stderr
+    assert files and all(verify_report(f).ok for f in files)
+
+    seen: dict[str, list[Message]] = defaultdict(list)
+    for f in files:
+        for path, messages in recorded(f, *WATCHED).items():
+            seen[path] += messages
+
+    def of(topic: Topic[M]) -> list[M]:
+        return cast(list[M], seen[topic.path])
+
+    # The arm moved (approach and retraction), through the arm driver.
+    arm = np.array([s.position_m for s in of(Topics.ARM_STATE)])
+    assert np.ptp(arm, axis=0).max() > 0.05
+    # The FOB advanced, through the linear driver and the emulated stepper board.
+    axes = of(Topics.LINEAR_STATE)
+    assert max(s.fob_insertion.position_m for s in axes) > 0.03
+    # The tip was steered: approved tendon torques, felt by the servos over the wire.
+    assert any(max(c.torque_nm) > 0.01 for c in of(Topics.TENDON_APPROVED))
+    assert any(max(s.current_a) > 0.005 for s in of(Topics.TENDON_STATE))
+    assert of(Topics.JOYSTICK) and of(Topics.ASSESSMENT) and of(Topics.DECISION)

@@ -10,6 +10,7 @@ import argparse
 import importlib.util
 import json
 import os
+import re
 import subprocess
 import sys
 from collections.abc import Iterator, Sequence
@@ -118,7 +119,8 @@ def test_top_level_help_lists_every_command_and_examples(
 ) -> None:
     text = helps[()].stdout
     for (name,) in [c for c in SUBCOMMANDS if len(c) == 1]:
-        assert f"    {name} " in text, name
+        # a long name has its help on the next line
+        assert re.search(rf"^    {re.escape(name)}(\s|$)", text, re.MULTILINE), name
     assert "examples:" in text
     assert "bris demo" in text
 

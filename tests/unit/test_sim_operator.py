@@ -93,6 +93,14 @@ def test_approach_presses_the_approach_button_and_waits_for_the_arm() -> None:
     assert requests(done) == [Phase.FINE_ALIGNMENT]
 
 
+def test_hands_off_the_stick_while_the_arm_moves_to_a_waypoint() -> None:
+    run = Run(stick_noise=0.05, tremor_amplitude=0.02, reaction_time_s=0.0)
+    moving = allowing(Phase.APPROACH, arm_moving=True, arm_waypoint="approach")
+    assert all(a.axes == (0.0, 0.0, 0.0) for a in run.hold(moving, 1.0))
+    aligning = run.hold(allowing(Phase.FINE_ALIGNMENT), 0.5)
+    assert any(a.axes[0] != 0.0 for a in aligning)  # hands back on: tremor and noise
+
+
 def test_navigation_advances_slows_and_reports_the_target() -> None:
     run = Run(reaction_time_s=0.0, target_distance_m=0.02, settle_s=0.5)
     far = run.hold(allowing(Phase.NAVIGATION, cue=Cue.ADVANCE, carina_distance_m=0.09), 0.2)
