@@ -3,8 +3,9 @@
 What runs, on an embedded Zenoh (loopback), in this order: the recorder; the simulator
 (the rig at the wire: the Dynamixel bus and the stepper board on pseudo-terminals, the
 shape sensor, the FOB and mouthpiece cameras, the ground truth); the tendon, linear and arm
-drivers; perception and the MPC; the supervisor and teleop; and a simulated Operator A at
-the stick (``sim-operator``), who confirms each phase. The procedure runs from the approach
+drivers; perception and the MPC; the supervisor and teleop; then, as Operator B would at
+the console, both lead screws are homed; and a simulated Operator A takes the stick
+(``sim-operator``) and confirms each phase. The procedure runs from the approach
 to the arm's retraction; the demo stops when the supervisor reports it complete (or
 aborted, or at ``--duration``), stops every process (publishers before the recorder, so it
 keeps their last messages), verifies the MCAP and prints a summary: the phase timeline, the
@@ -28,11 +29,37 @@ from typing import Any
 
 from bris.schemas import messages as m
 from bris.schemas.topics import Topics
+from bris.shared.bus import Bus, ZenohSettings, ZenohTransport
 from bris.shared.launch import Launcher
 
 RECORDER = "recorder"
 OPERATOR = "operator"
 DONE = frozenset({m.Phase.COMPLETE, m.Phase.ABORTED})
+
+
+def home_axes(launcher: Launcher, timeout_s: float = 60.0) -> None:
+    """Operator B's first step at the console: home both lead screws (the supervisor allows
+    it only before the approach; the linear driver moves nothing until its axis is homed)."""
+    console = Bus(
+        ZenohTransport(ZenohSettings(connect=(launcher.endpoint,))),
+        rig=launcher.rig,
+        source="console",
+    )
+    try:
+        states = launcher.bus.latest(Topics.LINEAR_STATE)
+        requests = console.publisher(Topics.LINEAR_REQUEST)
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            state = states.get()
+            if state is not None and state.fob_insertion.homed and state.et_advance.homed:
+                return
+            for axis in (m.AxisId.FOB_INSERTION, m.AxisId.ET_ADVANCE):
+                if state is None or not getattr(state, axis.value).homed:
+                    requests.send(axis=axis, mode=m.AxisMode.HOME)
+            time.sleep(1.0)
+        raise TimeoutError(f"the lead screws were not homed within {timeout_s:.0f} s")
+    finally:
+        console.close()
 
 
 def stages(run_dir: Path, airway: str, seed: int) -> list[list[tuple[str, str, list[str]]]]:
@@ -76,6 +103,12 @@ class Watch:
     assessment: m.AirwayAssessment | None = None
     faults: Counter[str] = field(default_factory=Counter)
     lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def restart(self) -> None:
+        """The procedure starts now: the clock from here, the phase it starts in at 0 s."""
+        with self.lock:
+            self.started = time.monotonic()
+            self.phases = [(0.0, p) for _, p in self.phases[-1:]]
 
     def on_phase(self, p: m.ProcedurePhase) -> None:
         with self.lock:
@@ -173,12 +206,18 @@ def run_demo(
         bus.subscribe(Topics.ASSESSMENT, watch.on_assessment)
         launcher.start(RECORDER, [f"output_dir={json.dumps(str(record_dir))}"])
         launcher.wait_alive([RECORDER])
-        for stage in plan:
+        *rig_stages, operator_stage = plan
+        for stage in rig_stages:
             for instance, service, assignments in stage:
                 launcher.start(service, assignments, instance=instance)
             launcher.wait_alive([instance for instance, _, _ in stage], timeout_s=90.0)
-        print("bris demo: all services alive; the procedure starts", file=sys.stderr)
-        watch.started = time.monotonic()
+        print("bris demo: all services alive; homing the lead screws", file=sys.stderr)
+        home_axes(launcher)
+        for instance, service, assignments in operator_stage:
+            launcher.start(service, assignments, instance=instance)
+        launcher.wait_alive([instance for instance, _, _ in operator_stage], timeout_s=90.0)
+        print("bris demo: the operator is at the stick; the procedure starts", file=sys.stderr)
+        watch.restart()
         while time.monotonic() - watch.started < duration_s and watch.phase not in DONE:
             time.sleep(1.0)
             print(watch.line(), file=sys.stderr)

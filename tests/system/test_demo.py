@@ -67,7 +67,7 @@ def test_demo_runs_one_full_procedure_recorded_and_verified(tmp_path: Path) -> N
     result = subprocess.run(
         [
             *(sys.executable, "-m", "bris.shared.cli", "demo", "--out", str(tmp_path)),
-            *("--duration", "60", "--json"),
+            *("--duration", "90", "--json"),
         ],
         capture_output=True,
         timeout=600,
