@@ -81,3 +81,10 @@ class ManualClock:
     def wait_event(self, event: threading.Event, monotonic_deadline_ns: int) -> bool:
         """No waiting in lockstep: what was delivered has been delivered (synchronously)."""
         return event.is_set()
+
+
+def is_lockstep(clock: Clock) -> bool:
+    """Whether time only moves when told to (lockstep trials, tests): nothing measured on the
+    wall clock — a solve's duration, say — may then change what a node does, or a run would
+    depend on the machine's load."""
+    return isinstance(clock, ManualClock)

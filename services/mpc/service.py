@@ -34,6 +34,7 @@ from bris.services.mpc.core import ControllerConfig, MpcCore, Output, TipReferen
 from bris.services.mpc.loading import load_model
 from bris.services.mpc.problem import Lumen
 from bris.services.mpc.threads import single_thread_blas
+from bris.shared.clock import is_lockstep
 from bris.shared.service import LoopConfig, Runtime, ServiceDefinition
 
 log = logging.getLogger(__name__)
@@ -58,6 +59,7 @@ def load_lumen(path: str) -> Lumen | None:
 class MpcNode:
     def __init__(self, config: MpcServiceConfig, runtime: Runtime) -> None:
         bus = runtime.bus
+        self._lockstep = is_lockstep(runtime.clock)
         if not single_thread_blas():
             log.warning("could not limit BLAS to one thread: solves may be slow")
         loaded = load_model(config.artifact or None)
@@ -104,11 +106,12 @@ class MpcNode:
         state = self._tendon_state.get()
         if state is not None:
             core.seed_command(state.torque_nm)
-        # the solve's own duration decides a deadline miss: a process clock, not the loop's
+        # the solve's own duration decides a deadline miss: a process clock, not the loop's;
+        # in lockstep no wall-clock duration may change the run (it would depend on load)
         start = time.perf_counter_ns()
         proposal = core.solve(now_mono_ns)
         elapsed_s = (time.perf_counter_ns() - start) / 1e9
-        out = core.finish(proposal, elapsed_s)
+        out = core.finish(proposal, 0.0 if self._lockstep else elapsed_s)
         self._publish(out)
 
     def _publish(self, out: Output) -> None:

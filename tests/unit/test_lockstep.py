@@ -11,7 +11,7 @@ from bris.schemas import messages as m
 from bris.schemas.topics import Topics
 from bris.services.trials.lockstep import LockstepStack
 from bris.services.trials.rig import DEFINITION as RIG
-from bris.shared.clock import ManualClock, WallClock
+from bris.shared.clock import ManualClock, WallClock, is_lockstep
 
 
 def rig_stack(*assignments: str) -> LockstepStack:
@@ -101,3 +101,7 @@ def test_clocks_wait_for_an_event_only_in_real_time() -> None:
     assert wall.wait_event(event, wall.monotonic_ns() + 20_000_000) is False  # waited 20 ms
     event.set()
     assert manual.wait_event(event, 0) and wall.wait_event(event, wall.monotonic_ns() + 10**9)
+
+
+def test_only_a_manual_clock_is_lockstep() -> None:
+    assert is_lockstep(ManualClock()) and not is_lockstep(WallClock())
