@@ -134,14 +134,12 @@ def _observe(stack: LockstepStack) -> TrialLog:
         Topics.JOYSTICK,
         lambda j: trial.stick.append((stack.time_s, float(j.hat[0]), float(j.hat[1]), j.axes[1])),
     )
-    bus.subscribe(
-        Topics.FAULT,
-        lambda f: (
+
+    def on_fault(f: m.Fault) -> None:
+        if f.active and f.severity in (m.Severity.ERROR, m.Severity.CRITICAL):
             trial.faults.append(f"{stack.time_s:.2f} {f.component}:{f.code}")
-            if f.active and f.severity in (m.Severity.ERROR, m.Severity.CRITICAL)
-            else None
-        ),
-    )
+
+    bus.subscribe(Topics.FAULT, on_fault)
     return trial
 
 
