@@ -47,6 +47,27 @@ def add_commands(
         )
     )
 
+    shot = console_sub.add_parser(
+        "screenshot",
+        help="the console page at one instant of a recording, as a PNG",
+        description="Serve FILE (an MCAP) as `bris console replay` does, open the page in "
+        "headless Chromium, move the timeline to --at (a fraction of the recording) and save "
+        "the page as --out.",
+    )
+    shot.add_argument("file", type=Path)
+    shot.add_argument("--out", type=Path, required=True, help="PNG to write")
+    shot.add_argument("--at", type=float, default=0.5, help="where in the recording (0 … 1)")
+    shot.add_argument("--settle", type=float, default=2.0, help="seconds to let the page draw")
+    shot.set_defaults(
+        handler=lambda a: _call(
+            "bris.services.console.screenshot:main",
+            path=a.file,
+            out=a.out,
+            at_fraction=a.at,
+            settle_s=a.settle,
+        )
+    )
+
     hasher = console_sub.add_parser(
         "hash-password",
         help="an operator password's scrypt hash, for the console's `operators` config",

@@ -32,6 +32,7 @@ import pytest
 from bris.schemas import messages as m
 from bris.schemas.topics import Topics
 from bris.services.console.auth import hash_password
+from bris.services.console.screenshot import CHROMIUM, CHROMIUM_ARGS
 from bris.services.synthetic.core import encode_jpeg, render_airway
 from bris.shared import codec
 from bris.shared.launch import Launcher, free_tcp_port
@@ -39,17 +40,6 @@ from tests.bus_wait import wait_until
 
 pytestmark = pytest.mark.system
 
-CHROMIUM = Path("/usr/bin/chromium")
-# Flags this closed network needs (background services would time out on every start).
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
 DOCS_SCREENSHOT = Path(__file__).resolve().parents[2] / "docs" / "images" / "console.png"
 PASSWORD = "test-operator-password"
 WAIT_MS = 15_000
@@ -536,3 +526,16 @@ def test_console_server_gone_freezes_the_page_as_not_live(live: Live) -> None:
     page.wait_for_selector("#connection-lost", state="visible", timeout=WAIT_MS)
     assert "NOT LIVE" in text_of(page, "#connection-lost")
     assert "disconnected" in str(page.locator("body").get_attribute("class"))
+
+
+def test_screenshot_command_saves_the_page_of_a_recording(tmp_path: Path) -> None:
+    _browser_available()
+    from bris.services.console.screenshot import main as screenshot
+    from tests.unit.test_console_replay import write_trial
+
+    out = tmp_path / "shot.png"
+    assert screenshot(write_trial(tmp_path), out, at_fraction=0.5, settle_s=1.0) == 0
+    stats = screenshot_stats(out.read_bytes())
+    assert stats["std"] > 10.0  # not a blank page
+    assert screenshot(tmp_path / "missing.mcap", out, 0.5, 0.1) == 2
+    assert screenshot(write_trial(tmp_path), out, 1.5, 0.1) == 2
