@@ -28,7 +28,7 @@ CHROMIUM_ARGS = [
     "--disable-component-update",
     "--disable-sync",
 ]
-VIEWPORT = {"width": 1600, "height": 1000}
+WIDTH_PX, HEIGHT_PX = 1600, 1000
 
 
 def _free_port() -> int:
@@ -74,7 +74,7 @@ def main(path: Path, out: Path, at_fraction: float, settle_s: float) -> int:
         _wait_up(url, server, timeout_s=60.0)
         with sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
-            page = browser.new_page(viewport=VIEWPORT)
+            page = browser.new_page(viewport={"width": WIDTH_PX, "height": HEIGHT_PX})
             page.goto(url)
             page.wait_for_selector("#replay-slider")
             page.evaluate(
