@@ -40,7 +40,7 @@ from bris.services.supervisor.core import (
     SupervisorSettings,
 )
 from bris.shared.bus import LatestReader, Publisher
-from bris.shared.clock import Clock, WallClock
+from bris.shared.clock import Clock
 from bris.shared.service import LoopConfig, Runtime, ServiceDefinition
 
 log = logging.getLogger("bris.supervisor")
@@ -113,7 +113,6 @@ class SupervisorNode:
         self._period_ns = round(1e9 / config.loop_hz)
         # Serving arrivals between cycles waits on real time: only on a wall clock. In
         # lockstep (a manual clock, synchronous delivery) arrivals wait for the next tick.
-        self._serve = isinstance(clock, WallClock)
         self._state_period_ns = round(1e9 / config.state_hz)
         self._core = SupervisorCore(config.policy, self._now())
         self._wake = threading.Event()
@@ -183,14 +182,13 @@ class SupervisorNode:
         if now.mono_ns >= self._next_state_ns:
             self._publish_state()
             self._next_state_ns = now.mono_ns + self._state_period_ns
-        if self._serve:
-            self._serve_arrivals(now_mono_ns + self._period_ns - self._period_ns // 10)
+        self._serve_arrivals(now_mono_ns + self._period_ns - self._period_ns // 10)
 
     def _serve_arrivals(self, until_ns: int) -> None:
-        """Until shortly before the next cycle: requests and e-stops at once."""
+        """Until shortly before the next cycle: requests and e-stops at once (in lockstep the
+        clock does not wait: everything delivered has been taken already)."""
         while not self._stop.is_set():
-            remaining_ns = until_ns - self._clock.monotonic_ns()
-            if remaining_ns <= 0 or not self._wake.wait(remaining_ns / 1e9):
+            if not self._clock.wait_event(self._wake, until_ns):
                 return
             self._wake.clear()
             self._take_estops()

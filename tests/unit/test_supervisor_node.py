@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 
 from bris.schemas import messages as m
@@ -10,6 +12,11 @@ from bris.services.supervisor.service import DEFINITION, SupervisorConfig
 from bris.shared.bus import Bus, MemoryNetwork, MemoryTransport
 from bris.shared.clock import ManualClock
 from bris.shared.service import ServiceHost
+
+
+class NeverWait(threading.Event):
+    def wait(self, timeout: float | None = None) -> bool:
+        raise AssertionError("a lockstep node waited on real time")
 
 
 def test_lockstep_ticks_gate_requests_without_waiting_on_real_time() -> None:
@@ -47,5 +54,10 @@ def test_lockstep_ticks_gate_requests_without_waiting_on_real_time() -> None:
     assert out is not None and np.allclose(out.linear_velocity_m_s, [0.05, 0.0, 0.0])
     decision = decisions.pop()
     assert decision is not None and decision.verdict is m.Verdict.CLAMPED
-    assert host.node._serve is False  # type: ignore[attr-defined]  # no real-time waits
+    # No real-time waits: under a manual clock the wake event is never waited on.
+    host.node._wake = NeverWait()  # type: ignore[attr-defined]
+    send(0.01)
+    clock.advance(0.02)
+    host.tick()
+    assert decisions.pop() is not None
     host.close()
