@@ -125,6 +125,10 @@ class _Axis:
             self.target_m += max(-move, min(move, error))
 
 
+#: The ET tube's track is the FOB tip's path sampled every this much of insertion.
+TRACK_STEP_M = 0.001
+
+
 class SimWorld:
     """The rig in MuJoCo. Deterministic for a seed; see the module docstring."""
 
@@ -236,6 +240,15 @@ class SimWorld:
         self._et_axis = _Axis(0.0, -0.01, 0.35, self.axis_max_speed_m_s)
         self.data.ctrl[self._insert_act] = 0.0
         mujoco.mj_forward(self.model, self.data)
+        #: (FOB axis position, tip position) each time the FOB went deeper than before: the
+        #: track the ET tube follows once it is past the FOB's tip.
+        self._tip_track: list[tuple[float, np.ndarray]] = []
+        self._record_track()
+
+    def _record_track(self) -> None:
+        depth = float(self.data.qpos[self._insert_qpos])
+        if not self._tip_track or depth > self._tip_track[-1][0] + TRACK_STEP_M:
+            self._tip_track.append((depth, self.data.site_xpos[self._tip_site].copy()))
 
     # ------------------------------------------------------------------ time and stepping
     @property
@@ -295,6 +308,7 @@ class SimWorld:
             mujoco.mj_step(m, d)
             self._steps += 1
         self._current = np.array(currents)
+        self._record_track()
 
     # ------------------------------------------------------------------ inputs
     def set_insertion_target(self, position_m: float) -> None:
@@ -399,6 +413,17 @@ class SimWorld:
         if s <= total:
             out: np.ndarray = _polyline_at(nodes, self._link_s, np.array([max(0.0, s)]))[0]
             return out
+        # Past the FOB's tip the tube lies on the track the tip made on its way in (the FOB
+        # withdrawn through it, or the tube railroaded beyond it), then straight on.
+        along = s - total + self.insertion_m  # the FOB axis position that tip track needs
+        track = self._tip_track
+        if track and along <= track[-1][0]:
+            depths = np.array([t[0] for t in track])
+            points = np.array([t[1] for t in track])
+            on_track: np.ndarray = np.array(
+                [np.interp(along, depths, points[:, k]) for k in range(3)]
+            )
+            return on_track
         forward = self.data.xmat[self._tip_body].reshape(3, 3)[:, 2]
         beyond: np.ndarray = nodes[-1] + (s - total) * forward
         return beyond

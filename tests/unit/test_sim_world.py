@@ -165,6 +165,24 @@ def test_et_tube_rides_on_the_fob(world: SimWorld) -> None:
     assert ahead @ world.tip_state().forward == pytest.approx(0.02, abs=2e-4)
 
 
+def test_et_tube_stays_on_the_fob_track_when_the_fob_is_withdrawn(world: SimWorld) -> None:
+    world.reset()
+    world.set_insertion_target(0.12)  # round the oropharyngeal bend
+    world.step(2000)
+    assert world.insertion_m == pytest.approx(0.12, abs=0.005)
+    world.set_et_target(world.insertion_m + world.et_home_gap_m)  # ET tip at the FOB tip
+    world.step(1500)
+    railroaded = world.et_tip_position_m()
+    assert np.linalg.norm(railroaded - world.tip_state().position_m) < 0.002
+    world.set_insertion_target(0.0)  # the FOB withdrawn through the tube
+    world.step(1500)
+    assert world.insertion_m < 0.003
+    assert np.linalg.norm(world.et_tip_position_m() - railroaded) < 0.003
+    tip = world.tip_state()  # straight on from the withdrawn FOB's tip would be far off
+    straight = tip.position_m + 0.12 * tip.forward
+    assert np.linalg.norm(straight - railroaded) > 0.01
+
+
 def test_render_gives_sane_rgb_and_metric_depth(world: SimWorld) -> None:
     world.reset()
     g = world.geometry
