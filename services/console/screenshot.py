@@ -14,6 +14,7 @@ import sys
 import time
 import urllib.request
 from pathlib import Path
+from typing import Any
 
 #: Debian's Chromium (scripts/setup-browser installs it); Playwright drives it as it is.
 CHROMIUM = Path("/usr/bin/chromium")
@@ -51,6 +52,36 @@ def _wait_up(url: str, process: subprocess.Popen[bytes], timeout_s: float) -> No
     raise TimeoutError(f"the replay server did not answer within {timeout_s:.0f} s")
 
 
+def shoot_recording(
+    browser: Any, path: Path, out: Path, at_fraction: float, settle_s: float
+) -> None:
+    """Serve ``path`` in a replay child process and save its page at ``at_fraction``."""
+    port = _free_port()
+    command = [sys.executable, "-m", "bris.shared.cli", "console", "replay", str(path)]
+    server = subprocess.Popen([*command, "--port", str(port)], stdin=subprocess.DEVNULL)
+    url = f"http://127.0.0.1:{port}/"
+    try:
+        _wait_up(url, server, timeout_s=60.0)
+        page = browser.new_page(viewport={"width": WIDTH_PX, "height": HEIGHT_PX})
+        try:
+            page.goto(url)
+            page.wait_for_selector("#replay-slider")
+            page.evaluate(
+                """(f) => { const s = document.getElementById('replay-slider');
+                   s.value = String(Math.round(f * 1000));
+                   s.dispatchEvent(new Event('input')); }""",
+                at_fraction,
+            )
+            time.sleep(settle_s)  # the page redraws at the camera rate
+            out.parent.mkdir(parents=True, exist_ok=True)
+            page.screenshot(path=str(out), full_page=True)
+        finally:
+            page.close()
+    finally:
+        server.terminate()
+        server.wait(10)
+
+
 def main(path: Path, out: Path, at_fraction: float, settle_s: float) -> int:
     if not 0.0 <= at_fraction <= 1.0:
         print("bris console screenshot: --at must lie in [0, 1]", file=sys.stderr)
@@ -66,29 +97,11 @@ def main(path: Path, out: Path, at_fraction: float, settle_s: float) -> int:
     if not CHROMIUM.exists():
         print(f"bris console screenshot: needs {CHROMIUM} (scripts/setup-browser)", file=sys.stderr)
         return 2
-    port = _free_port()
-    command = [sys.executable, "-m", "bris.shared.cli", "console", "replay", str(path)]
-    server = subprocess.Popen([*command, "--port", str(port)], stdin=subprocess.DEVNULL)
-    url = f"http://127.0.0.1:{port}/"
-    try:
-        _wait_up(url, server, timeout_s=60.0)
-        with sync_playwright() as pw:
-            browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
-            page = browser.new_page(viewport={"width": WIDTH_PX, "height": HEIGHT_PX})
-            page.goto(url)
-            page.wait_for_selector("#replay-slider")
-            page.evaluate(
-                """(f) => { const s = document.getElementById('replay-slider');
-                   s.value = String(Math.round(f * 1000));
-                   s.dispatchEvent(new Event('input')); }""",
-                at_fraction,
-            )
-            time.sleep(settle_s)  # the page redraws at the camera rate
-            out.parent.mkdir(parents=True, exist_ok=True)
-            page.screenshot(path=str(out), full_page=True)
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        try:
+            shoot_recording(browser, path, out, at_fraction, settle_s)
+        finally:
             browser.close()
-    finally:
-        server.terminate()
-        server.wait(10)
     print(f"bris console screenshot: {out}", file=sys.stderr)
     return 0

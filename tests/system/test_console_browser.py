@@ -528,13 +528,13 @@ def test_console_server_gone_freezes_the_page_as_not_live(live: Live) -> None:
     assert "disconnected" in str(page.locator("body").get_attribute("class"))
 
 
-def test_screenshot_command_saves_the_page_of_a_recording(tmp_path: Path) -> None:
-    _browser_available()
+def test_screenshot_command_saves_the_page_of_a_recording(browser: Any, tmp_path: Path) -> None:
     from bris.services.console.screenshot import main as screenshot
+    from bris.services.console.screenshot import shoot_recording
     from tests.unit.test_console_replay import write_trial
 
     out = tmp_path / "shot.png"
-    assert screenshot(write_trial(tmp_path), out, at_fraction=0.5, settle_s=1.0) == 0
+    shoot_recording(browser, write_trial(tmp_path), out, at_fraction=0.5, settle_s=1.0)
     stats = screenshot_stats(out.read_bytes())
     assert stats["std"] > 10.0  # not a blank page
     assert screenshot(tmp_path / "missing.mcap", out, 0.5, 0.1) == 2
