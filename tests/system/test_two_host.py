@@ -682,8 +682,10 @@ def test_cutting_the_link_drops_perception_and_the_supervisor_reacts(hosts: TwoH
     cut_ns = time.monotonic_ns()
     result = _ip("-n", hosts.gpu, "link", "set", hosts.gpu_link, "down")
     assert result.returncode == 0, result.stderr
+    # A generous wait: the figures below are the measurement; on a loaded two-core machine
+    # the router-side listener once saw the supervisor's fault and state only after 10 s.
     events = router.log.wait_for(
-        reacted, f"perception's loss seen{with_supervisor}", 10.0, cut_index
+        reacted, f"perception's loss seen{with_supervisor}", 30.0, cut_index
     )
     gone = _alive(events, "perception", False)[0]
     detection_ms = (gone["mono_ns"] - cut_ns) / 1e6
