@@ -574,7 +574,7 @@ def test_the_perception_service_assesses_jetson_frames_across_the_link(hosts: Tw
     the workstation side, each with its own identity; the figure is a FOB frame's stamp on
     the Jetson to its assessment back at the Jetson's router (inference included)."""
     if "perception" not in hosts.services:
-        pytest.skip("no perception service registered yet")
+        pytest.fail("no perception service registered")
     router = _router(hosts)
     start = 0  # they started with the router
     camera, perception = hosts.services["camera-fob"], hosts.services["perception"]
@@ -642,7 +642,7 @@ def _start_health_probes(hosts: TwoHosts) -> None:
 def test_the_compose_healthcheck_probe_over_tls(hosts: TwoHosts) -> None:
     """Healthy for the running supervisor, unhealthy for a service that is not there."""
     if "supervisor" not in hosts.services:
-        pytest.skip("no supervisor service registered yet")
+        pytest.fail("no supervisor service registered")
     probes = {p.name: p for p in hosts.procs if p.name.startswith("probe-")}
     codes = {name: hosts.finish(probes[f"probe-{name}"], 60.0) for name in PROBES}
     assert codes["supervisor"] == 0, probes["probe-supervisor"].stderr()
