@@ -18,6 +18,12 @@ timeout, so a device that stops draining cannot block a write forever (a pty who
 stalls does exactly that). The port is locked (``flock``, pyserial's ``exclusive``): a
 second driver on the same bus fails to open instead of interleaving packets.
 
+A late reply is never read as the answer to a later request: the SDK's Sync Read receive
+(``readRx``) takes the first packet from the right id whatever its length, so a reply to an
+earlier, timed-out Sync Read of another block (the present block's bytes read as the status
+block, say) would decode as nonsense hardware-error bits. :class:`LengthCheckedPacketHandler`
+skips any reply whose parameter count is not the one requested (counted as stale).
+
 A Sync Read of four servos is bounded by one packet timeout: once it expires the SDK
 reports every remaining servo's reply as timed out. A failed transaction is repeated up to
 ``retries`` times (counted in :attr:`DynamixelIO.retries`); a status packet's own error
@@ -46,6 +52,13 @@ from typing import Any, TypeVar
 
 import dynamixel_sdk as sdk
 import serial
+from dynamixel_sdk.protocol2_packet_handler import (  # status packet offsets
+    PKT_ERROR,
+    PKT_ID,
+    PKT_LENGTH_H,
+    PKT_LENGTH_L,
+    PKT_PARAMETER0,
+)
 
 from bris.services.tendon_driver.core import (
     MODEL_NUMBER,
@@ -111,6 +124,31 @@ def describe(result: int, error: int = 0) -> str:
     if error & ERROR_NUMBER_MASK:
         text += " " + str(handler.getRxPacketError(error))
     return text
+
+
+class LengthCheckedPacketHandler(sdk.Protocol2PacketHandler):  # type: ignore[misc]
+    """Protocol 2.0 whose Sync Read receive accepts only a reply of the requested length
+    from the requested id; any other complete packet is stale and skipped (see the module
+    notes). The packet timeout still bounds the wait."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        #: Complete, valid replies skipped because they answered another request.
+        self.stale_replies = 0
+
+    def readRx(  # noqa: N802 - SDK name
+        self, port: Any, dxl_id: int, length: int
+    ) -> tuple[list[int], int, int]:
+        while True:
+            packet, result = self.rxPacket(port, False)
+            if result != sdk.COMM_SUCCESS:
+                return [], int(result), 0
+            # LENGTH counts the instruction, the error byte and the CRC besides the data.
+            data_length = sdk.DXL_MAKEWORD(packet[PKT_LENGTH_L], packet[PKT_LENGTH_H]) - 4
+            if packet[PKT_ID] == dxl_id and data_length == length:
+                start = PKT_PARAMETER0 + 1
+                return list(packet[start : start + length]), int(result), int(packet[PKT_ERROR])
+            self.stale_replies += 1
 
 
 class BoundedPortHandler(sdk.PortHandler):  # type: ignore[misc]
@@ -185,12 +223,17 @@ class DynamixelIO:
         #: Transactions repeated after a failure, since this object was made.
         self.retries = 0
         self._port: BoundedPortHandler | None = None
-        self._packet = sdk.PacketHandler(PROTOCOL_VERSION)
+        self._packet = LengthCheckedPacketHandler()
         self._status: Any = None
         self._present: Any = None
         self._watchdog: Any = None
         self._goal: Any = None
         self._torque: Any = None
+
+    @property
+    def stale_replies(self) -> int:
+        """Late replies skipped since this object was made (see the module notes)."""
+        return int(self._packet.stale_replies)
 
     # ---------------------------------------------------------------- port
     @property
