@@ -6,12 +6,13 @@ newer twist supersedes an older one), approved waypoint goals
 (:data:`Topics.ESTOP`, subscribed directly). Out: :class:`ArmState` every loop (50 Hz by
 default) and :class:`Fault` changes (active ones repeated every ``fault_repeat_s``).
 
-The loop, each step: e-stops first; while disconnected, a connect attempt when its backoff
-has passed; a reading; then the commands; then the core's upkeep (deadline, workspace,
-arrival); the backend calls; state and faults out. A :class:`BackendError` anywhere ends
-the connection: the backend is closed, ``fault=disconnected`` is published and the
-driver reconnects with an exponential backoff. Nothing moves after a reconnect until a new
-approved command says so.
+The loop, each step: e-stops first; while disconnected, a connect attempt when its
+backoff has passed; a reading; then the commands; then the core's upkeep (deadline,
+workspace, arrival); the backend calls; state and faults out. Between steps an e-stop
+that arrives wakes the loop and stops the arm at once, not at the next step. A
+:class:`BackendError` anywhere ends the connection: the backend is closed,
+``fault=disconnected`` is published and the driver reconnects with an exponential backoff.
+Nothing moves after a reconnect until a new approved command says so.
 
 ``backend = "sim"`` runs :class:`~.sim_backend.KinematicArm` in this process; ``"xarm"``
 the UFactory adapter (extra ``arm``) at ``xarm_host``.
@@ -19,14 +20,16 @@ the UFactory adapter (extra ``arm``) at ``xarm_host``.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import logging
+import threading
 from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from bris.schemas.messages import Severity
+from bris.schemas.messages import EStop, Severity
 from bris.schemas.topics import Topics
 from bris.services.arm_driver.backend import IDENTITY_XYZW, ArmBackend, BackendError, Pose
 from bris.services.arm_driver.core import (
@@ -129,7 +132,10 @@ class ArmDriverNode:
         self._faults = bus.publisher(Topics.FAULT)
         self._velocity = bus.latest(Topics.ARM_VELOCITY_APPROVED)
         self._waypoints = bus.queue(Topics.ARM_WAYPOINT_APPROVED, maxlen=WAYPOINT_QUEUE)
-        self._estops = bus.queue(Topics.ESTOP, maxlen=ESTOP_QUEUE)
+        self._estops: collections.deque[EStop] = collections.deque(maxlen=ESTOP_QUEUE)
+        self._estop_arrived = threading.Event()
+        bus.subscribe(Topics.ESTOP, self._on_estop)
+        self._period_ns = round(1e9 / config.loop_hz)
         now = self._clock.monotonic_ns()
         self._next_connect_ns = now
         self._backoff_s = config.reconnect_initial_s
@@ -167,6 +173,23 @@ class ArmDriverNode:
         except BackendError as exc:
             self._lost(exc, now)
         self._publish(now)
+        self._serve_estops(now + self._period_ns - self._period_ns // 10)
+
+    def _on_estop(self, message: EStop) -> None:
+        """The bus's thread: hand over and wake the loop."""
+        self._estops.append(message)
+        self._estop_arrived.set()
+
+    def _serve_estops(self, until_ns: int) -> None:
+        """Until shortly before the next step, an arriving e-stop is applied at once (the
+        e-stop budget is shorter than a loop period). A manual clock does not wait."""
+        while self._clock.wait_event(self._estop_arrived, until_ns):
+            now = self._clock.monotonic_ns()
+            try:
+                self._handle_estops()
+            except BackendError as exc:
+                self._lost(exc, now)
+            self._publish(now)
 
     def _discard_commands(self) -> None:
         """While disconnected nothing is queued for later: a stale command never replays."""
@@ -175,7 +198,9 @@ class ArmDriverNode:
             self._core.waypoint(goal)  # refused: not connected
 
     def _handle_estops(self) -> None:
-        for message in self._estops.drain():
+        self._estop_arrived.clear()
+        while self._estops:
+            message = self._estops.popleft()
             reason = f"{message.reason} (by {message.operator})"
             if message.engaged:
                 log.warning("e-stop engaged: %s", reason)
