@@ -17,8 +17,10 @@ waypoints. Human-like:
   bang-bang with a deadband on the lumen vector, and a seeded chance of a late release;
 - **corrections**: a Withdraw cue (or its own estimate inside 1 cm of the carina) pulls the
   FOB back until the cue clears; a lost view (no lumen to aim at, or no reliable guidance)
-  backs it off slowly, steering the way the lumen last was, until it shows again — each
-  start of either counts as a corrective withdrawal;
+  backs it off slowly, steering the way the lumen last was, until it shows again; and when
+  pushing on gains no insertion (the tip caught on the wall: the axis does not move) it
+  lets the tip straighten and backs off a centimetre before trying again — each start of
+  any of these counts as a corrective withdrawal;
 - it asks for the next phase only when the phase's goal is met and the supervisor lists it
   in ``allowed_next``.
 
@@ -69,6 +71,13 @@ class OperatorProfile(BaseModel):
     fine_alignment_s: float = Field(default=2.0, ge=0.0)
     fine_alignment_stick: float = Field(default=0.15, ge=0.0, le=1.0)
     withdrawn_m: float = Field(default=0.005, ge=0.0, description="FOB out: insertion below")
+    stuck_window_s: float = Field(
+        default=4.0, gt=0.0, description="pushing on this long with no progress → stuck"
+    )
+    stuck_progress_m: float = Field(
+        default=0.001, ge=0.0, description="insertion gained in the window below this: stuck"
+    )
+    unstick_back_m: float = Field(default=0.01, gt=0.0, description="backed off when stuck")
     press_s: float = Field(default=0.2, gt=0.0, le=2.0, description="a button is held this long")
     approach_button: int = Field(default=2, ge=0, lt=32)
     home_button: int = Field(default=1, ge=0, lt=32)
@@ -148,6 +157,10 @@ class SimulatedOperator:
     _last_steer: Hat = (0, 0)
     _lost: bool = False
     _delay_s: float = 0.0
+    #: (since, insertion then) while pushing forward; None while not pushing.
+    _push_from: tuple[float, float] | None = None
+    #: Backing off after getting stuck, down to this insertion.
+    _unstick_to_m: float | None = None
 
     def __post_init__(self) -> None:
         self._rng = np.random.default_rng(self.seed)
@@ -173,6 +186,7 @@ class SimulatedOperator:
             self._phase, self._phase_since_s = seen.phase, now_s
             self._on_target_since_s, self._pressed, self._requested = None, None, None
             self._withdrawing = False
+            self._push_from, self._unstick_to_m = None, None
             self._delay_s = self._draw_delay()
         in_phase_s = now_s - (self._phase_since_s or now_s)
         phase = seen.phase
@@ -222,6 +236,28 @@ class SimulatedOperator:
         return self._pressed if now_s < self._press_until_s else None
 
     def _navigate(self, now_s: float, seen: Percept) -> tuple[float, Hat, bool, bool]:
+        p = self.profile
+        if self._unstick_to_m is not None:
+            if seen.fob_insertion_m > self._unstick_to_m:
+                return -p.withdraw_stick, (0, 0), False, False  # tip relaxed, backing off
+            self._unstick_to_m = None
+        forward, hat, done, started = self._guide(now_s, seen)
+        if forward < p.approach_stick or started:
+            self._push_from = None
+        elif self._push_from is None:
+            self._push_from = (now_s, seen.fob_insertion_m)
+        elif now_s - self._push_from[0] >= p.stuck_window_s:
+            if seen.fob_insertion_m - self._push_from[1] < p.stuck_progress_m:
+                self._push_from = None
+                self._unstick_to_m = seen.fob_insertion_m - p.unstick_back_m
+                self._on_target_since_s = None
+                return -p.withdraw_stick, (0, 0), False, True
+            self._push_from = (now_s, seen.fob_insertion_m)
+        return forward, hat, done, started
+
+    def _guide(self, now_s: float, seen: Percept) -> tuple[float, Hat, bool, bool]:
+        """Navigation by what the operator sees: (forward stick, hat, goal met, a corrective
+        withdrawal starts)."""
         p = self.profile
         distance = seen.carina_distance_m
         too_close = seen.cue is Cue.WITHDRAW or (

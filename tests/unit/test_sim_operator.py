@@ -157,6 +157,28 @@ def test_a_lost_view_backs_off_steering_the_way_the_lumen_was() -> None:
     assert back[-1].axes[1] > 0 and run.op.corrective_withdrawals == 1
 
 
+def test_pushing_on_without_progress_backs_off_a_centimetre_with_the_tip_relaxed() -> None:
+    run = Run(reaction_time_s=0.0, stuck_window_s=4.0, stuck_progress_m=0.001, unstick_back_m=0.01)
+    steer = {"cue": Cue.ADVANCE, "misalignment_px": (0.0, 40.0)}
+    moving = [
+        run.op.step(
+            run.t + k * DT, allowing(Phase.NAVIGATION, fob_insertion_m=0.1 + k * 1e-4, **steer)
+        )
+        for k in range(1, 500)
+    ]
+    run.t += 499 * DT
+    assert all(a.axes[1] > 0 for a in moving)  # 1 mm/s of progress: not stuck
+    caught = allowing(Phase.NAVIGATION, fob_insertion_m=0.15, **steer)
+    out = run.hold(caught, 8.5)  # the window that saw it moving ends first
+    back = [a for a in out if a.axes[1] < 0]
+    assert back and all(a.hat == (0, 0) for a in back)
+    assert sum(a.withdrawal_started for a in out) == 1
+    # it keeps backing off until a centimetre out, then pushes on again
+    assert run.hold(replace(caught, fob_insertion_m=0.145), 0.1)[-1].axes[1] < 0
+    assert run.hold(replace(caught, fob_insertion_m=0.139), 0.1)[-1].axes[1] > 0
+    assert run.op.corrective_withdrawals == 1
+
+
 def test_railroading_advances_until_the_tube_shows_then_withdraws_the_fob() -> None:
     run = Run(reaction_time_s=0.0, withdrawn_m=0.005)
     assert run.hold(allowing(Phase.RAILROADING), 0.2)[-1].axes[1] > 0
