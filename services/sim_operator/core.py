@@ -79,6 +79,9 @@ class OperatorProfile(BaseModel):
     )
     unstick_back_m: float = Field(default=0.01, gt=0.0, description="backed off when stuck")
     press_s: float = Field(default=0.2, gt=0.0, le=2.0, description="a button is held this long")
+    request_retry_s: float = Field(
+        default=1.0, gt=0.0, description="a refused phase request is asked again this late"
+    )
     approach_button: int = Field(default=2, ge=0, lt=32)
     home_button: int = Field(default=1, ge=0, lt=32)
     buttons: int = Field(default=12, ge=1, le=32, description="the stick's button count")
@@ -153,6 +156,7 @@ class SimulatedOperator:
     _pressed: int | None = None
     _press_until_s: float = -1.0
     _requested: Phase | None = None
+    _requested_at_s: float = 0.0
     _hat: Hat = (0, 0)
     _last_steer: Hat = (0, 0)
     _lost: bool = False
@@ -219,8 +223,10 @@ class SimulatedOperator:
             forward = 0.0 if done else -p.advance_stick
         request = None
         nxt = NEXT.get(phase)
-        if done and nxt is not None and nxt in seen.allowed_next and self._requested != nxt:
-            request, self._requested = nxt, nxt
+        # Asked once; asked again if the supervisor has not moved on a while later (refused).
+        asked = self._requested == nxt and now_s - self._requested_at_s < p.request_retry_s
+        if done and nxt is not None and nxt in seen.allowed_next and not asked:
+            request, self._requested, self._requested_at_s = nxt, nxt, now_s
         # While the arm moves to a waypoint the operator lets go of the stick (a touch would
         # take over from the move).
         hands_off = phase in (Phase.APPROACH, Phase.ARM_RETRACTION)

@@ -82,6 +82,12 @@ def test_it_asks_for_the_next_phase_only_when_allowed() -> None:
     assert requests(run.hold(allowing(Phase.IDLE), 0.5)) == [Phase.APPROACH]  # once
 
 
+def test_a_refused_request_is_asked_again_a_while_later() -> None:
+    run = Run(reaction_time_s=0.0, request_retry_s=1.0)
+    out = run.hold(allowing(Phase.FOB_HOLD), 2.5)  # the supervisor stays in fob_hold
+    assert requests(out) == [Phase.RAILROADING] * 3
+
+
 def test_approach_presses_the_approach_button_and_waits_for_the_arm() -> None:
     run = Run(reaction_time_s=0.0, approach_button=2, press_s=0.2)
     moving = allowing(Phase.APPROACH, arm_moving=True, arm_waypoint="approach")
