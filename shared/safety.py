@@ -1,4 +1,5 @@
-"""Small pure safety primitives: a latched e-stop and a per-stream freshness tracker.
+"""Small pure safety primitives: a latched e-stop, a per-stream freshness tracker, service
+presence, and an insertion-jam detector.
 
 Shared by the supervisor and, later, the drivers. No bus, no clock, no threads: times are
 nanoseconds passed in (monotonic for receive times and deadlines, wall clock for stamps).
@@ -6,6 +7,8 @@ nanoseconds passed in (monotonic for receive times and deadlines, wall clock for
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 
@@ -134,3 +137,46 @@ class Presence:
 
     def missing(self) -> tuple[str, ...]:
         return tuple(sorted(self.expected - self.alive))
+
+
+@dataclass
+class InsertionJam:
+    """The FOB tip not following the insertion axis: the shaft buckling behind a caught tip.
+
+    Fed the insertion axis position and the tip position (the shape sensor's distal point)
+    together. Over each ``window_m`` of axis advance the tip must move at least
+    ``min_ratio`` as far (its straight-line displacement; steering only adds to it); if it
+    does not, the insertion is jammed until the axis has been withdrawn ``release_m`` below
+    where the jam was found. A withdrawal restarts the window.
+    """
+
+    window_m: float = 0.01
+    min_ratio: float = 0.4
+    release_m: float = 0.005
+    jammed_at_m: float | None = None
+    #: axis position and tip position where the current window started
+    _axis0_m: float | None = None
+    _tip0_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    @property
+    def jammed(self) -> bool:
+        return self.jammed_at_m is not None
+
+    def update(self, axis_m: float, tip_m: Sequence[float]) -> bool:
+        """One paired sample; True while jammed."""
+        tip = (float(tip_m[0]), float(tip_m[1]), float(tip_m[2]))
+        if self.jammed_at_m is not None:
+            if axis_m <= self.jammed_at_m - self.release_m:
+                self.jammed_at_m = None
+                self._axis0_m, self._tip0_m = axis_m, tip
+            return self.jammed
+        if self._axis0_m is None or axis_m < self._axis0_m:
+            self._axis0_m, self._tip0_m = axis_m, tip
+            return False
+        advanced = axis_m - self._axis0_m
+        if advanced >= self.window_m:
+            moved = math.dist(tip, self._tip0_m)
+            if moved < self.min_ratio * advanced:
+                self.jammed_at_m = axis_m
+            self._axis0_m, self._tip0_m = axis_m, tip
+        return self.jammed

@@ -55,7 +55,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from bris.schemas import messages as m
 from bris.schemas.base import Header, Message
 from bris.schemas.topics import Topics
-from bris.shared.safety import Arrival, EStopLatch, Presence, StreamTracker
+from bris.shared.safety import Arrival, EStopLatch, InsertionJam, Presence, StreamTracker
 
 P = m.Phase
 NS = 1_000_000_000
@@ -203,6 +203,15 @@ class AxisLimits(_Section):
     et_range_m: tuple[float, float] = (0.0, 0.23)
     held_speed_m_s: float = Field(
         default=1e-4, gt=0.0, le=0.01, description="FOB insertion slower than this: held"
+    )
+    jam_window_m: float = Field(
+        default=0.01, gt=0.0, le=0.1, description="insertion over which the tip must follow"
+    )
+    jam_min_ratio: float = Field(
+        default=0.4, ge=0.0, le=1.0, description="tip displacement / insertion below: jammed"
+    )
+    jam_release_m: float = Field(
+        default=0.005, gt=0.0, le=0.05, description="withdrawn this far: the jam is cleared"
     )
 
     @model_validator(mode="after")
@@ -422,6 +431,8 @@ class SupervisorCore:
         self.tendon_state: m.TendonState | None = None
         self.stale_frames = 0  # assessments of a repeated or old camera frame, ignored
         self.held_torque_nm: np.ndarray = np.zeros(m.TENDON_COUNT)
+        ax = settings.axes
+        self.jam = InsertionJam(ax.jam_window_m, ax.jam_min_ratio, ax.jam_release_m)
         self._requests: dict[tuple[Request, str], StreamTracker] = {}
         self._faults = _FaultBook(_ns(settings.fault_repeat_s))
         self._changes: list[PhaseChange] = []
@@ -534,6 +545,8 @@ class SupervisorCore:
         lost = self.steering_lost()
         if lost is not None:
             out.append(f"{lost}: steering lost")
+        if self.jam.jammed:
+            out.append("the FOB tip does not follow the insertion: withdraw before advancing")
         if self.guidance(now) is None:
             out.append("no fresh confident assessment: no advancement")
         elif self.assessment is not None and self.assessment.zone is m.Zone.III:
@@ -571,7 +584,11 @@ class SupervisorCore:
         return kind in (Arrival.ACCEPTED, Arrival.RESTART)
 
     def on_backbone(self, msg: m.Backbone, now: Now) -> None:
-        self.on_stream(Stream.BACKBONE, msg.header, now)
+        if not self.on_stream(Stream.BACKBONE, msg.header, now):
+            return
+        linear = self.linear
+        if linear is not None and self.fresh(Stream.LINEAR_STATE, now):
+            self.jam.update(linear.fob_insertion.position_m, msg.points_m[-1])
 
     def on_assessment(self, msg: m.AirwayAssessment, now: Now) -> None:
         """Counted only for a new camera frame, itself recent: a perception loop that keeps
@@ -704,6 +721,11 @@ class SupervisorCore:
             out[("steering_lost", "tendon-driver")] = (
                 m.Severity.ERROR,
                 f"{lost}: no tendon approvals, no advancement",
+            )
+        if self.jam.jammed:
+            out[("insertion_jam", m.AxisId.FOB_INSERTION.value)] = (
+                m.Severity.WARNING,
+                "the FOB tip does not follow the insertion: no advance until withdrawn",
             )
         g = self.guidance(now)
         if g is not None and g.zone is m.Zone.III:
@@ -902,6 +924,8 @@ class SupervisorCore:
         lost = self.steering_lost()
         if fob and lost is not None:
             return f"{lost}: steering lost, no advancement"
+        if fob and self.jam.jammed:
+            return "the FOB tip does not follow the insertion (caught): withdraw first"
         fresh = self.fresh_assessment(now)
         if fresh is None:
             return "no fresh assessment: no advancement"

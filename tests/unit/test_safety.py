@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from bris.shared.safety import Arrival, EStopLatch, Presence, StreamTracker
+from bris.shared.safety import Arrival, EStopLatch, InsertionJam, Presence, StreamTracker
 
 MS = 1_000_000
 
@@ -97,3 +97,33 @@ def test_presence_arms_once_all_were_there_together() -> None:
     assert p.armed_once and p.missing() == ()
     p.update("a", False)
     assert p.armed_once and p.missing() == ("a",)
+
+
+def feed(jam: InsertionJam, axis_mm: list[float], tip_mm: list[float]) -> list[bool]:
+    """Axis positions and the tip's distance along a straight line, both in mm."""
+    return [
+        jam.update(a / 1000, (t / 1000, 0.0, 0.0)) for a, t in zip(axis_mm, tip_mm, strict=True)
+    ]
+
+
+def test_a_tip_that_follows_the_axis_is_no_jam() -> None:
+    jam = InsertionJam(window_m=0.01, min_ratio=0.4)
+    axis = [float(k) for k in range(60)]
+    assert not any(feed(jam, axis, [0.95 * a for a in axis]))  # a little lost in a bend
+
+
+def test_feeding_the_axis_while_the_tip_stays_is_a_jam_until_withdrawn() -> None:
+    jam = InsertionJam(window_m=0.01, min_ratio=0.4, release_m=0.005)
+    assert not any(feed(jam, [0.0, 5.0, 9.0], [0.0, 5.0, 9.0]))
+    # the tip is caught at 10 mm: the next full window sees it move 1 of 10 mm
+    out = feed(jam, [10.0, 15.0, 20.0, 25.0], [10.0, 10.5, 11.0, 11.0])
+    assert out == [False, False, True, True]
+    assert jam.jammed_at_m == pytest.approx(0.020)
+    assert feed(jam, [18.0], [11.0]) == [True]  # 2 mm back: not yet released
+    assert feed(jam, [15.0], [10.0]) == [False]  # 5 mm back below where it jammed
+
+
+def test_steering_sideways_counts_as_the_tip_moving() -> None:
+    jam = InsertionJam(window_m=0.01, min_ratio=0.4)
+    assert not jam.update(0.0, (0.0, 0.0, 0.0))
+    assert not jam.update(0.010, (0.002, 0.005, 0.0))  # 5.4 mm of 10: moving

@@ -759,3 +759,37 @@ def test_lost_steering_refuses_tendons_and_insertion_advance(
     assert rig.linear(FOB, -0.005, source="mpc").verdict is V.APPROVED  # withdrawal still
     _, faults = rig.core.step(rig.now)
     assert any(f.code == "steering_lost" and f.active for f in faults)
+
+
+def test_insertion_that_the_tip_does_not_follow_is_a_jam_until_withdrawn() -> None:
+    rig = Rig()
+    rig.ready(P.NAVIGATION)
+
+    def sample(axis_m: float, tip_x_m: float) -> None:
+        rig.advance(20)
+        points = np.zeros((m.BACKBONE_POINTS, 3))
+        points[-1, 0] = tip_x_m
+        rig.feed(backbone=False)  # fresh assessment, mpc, linear state …
+        rig.core.on_linear_state(
+            m.LinearAxesState(
+                header=rig.header("linear-driver", "ls"),
+                fob_insertion=axis_state(axis_m, 0.005),
+                et_advance=axis_state(0.05),
+                connected=True,
+            ),
+            rig.now,
+        )
+        rig.core.on_backbone(m.Backbone(header=rig.header("sim", "bb"), points_m=points), rig.now)
+
+    for k in range(11):  # 10 mm of insertion, the tip following
+        sample(0.1 + k * 0.001, k * 0.001)
+    assert rig.linear(FOB, 0.005, source="mpc").verdict is not V.REFUSED
+    for k in range(11, 22):  # 11 mm more, the tip caught at 10 mm
+        sample(0.1 + k * 0.001, 0.010)
+    d = rig.linear(FOB, 0.005, source="mpc")
+    assert d.verdict is V.REFUSED and "does not follow the insertion" in d.reason
+    _, faults = rig.core.step(rig.now)
+    assert any(f.code == "insertion_jam" and f.active for f in faults)
+    assert rig.linear(FOB, -0.005, source="mpc").verdict is V.APPROVED  # withdrawing is fine
+    sample(0.1 + 0.020 - 0.006, 0.009)  # withdrawn 6 mm: cleared
+    assert rig.linear(FOB, 0.005, source="mpc").verdict is not V.REFUSED
