@@ -37,14 +37,27 @@ class MemoryNetwork:
         self._subscribers: dict[int, tuple[zenoh.KeyExpr, SampleCallback]] = {}
         self._tokens: dict[int, str] = {}
         self._watchers: dict[int, tuple[zenoh.KeyExpr, LivelinessCallback]] = {}
+        #: key → the callbacks subscribed to it; cleared whenever a subscription changes
+        #: (matching every subscriber's key expression on every sample dominated lockstep).
+        self._targets: dict[str, list[SampleCallback]] = {}
 
-    def deliver(self, key: str, payload: bytes, encoding: str) -> None:
+    def deliver(self, key: str, payload: bytes, encoding: str, message: object = None) -> None:
         sample = RawSample(
-            key, bytes(payload), encoding, self.clock.now_ns(), self.clock.monotonic_ns()
+            key,
+            bytes(payload),
+            encoding,
+            self.clock.now_ns(),
+            self.clock.monotonic_ns(),
+            message,
         )
-        key_expr = zenoh.KeyExpr(key)
         with self._lock:
-            targets = [cb for expr, cb in self._subscribers.values() if expr.intersects(key_expr)]
+            targets = self._targets.get(key)
+            if targets is None:
+                key_expr = zenoh.KeyExpr(key)
+                targets = [
+                    cb for expr, cb in self._subscribers.values() if expr.intersects(key_expr)
+                ]
+                self._targets[key] = targets
         for callback in targets:
             try:
                 callback(sample)
@@ -55,6 +68,7 @@ class MemoryNetwork:
         ident = next(self._ids)
         with self._lock:
             self._subscribers[ident] = (zenoh.KeyExpr(key_expr), callback)
+            self._targets.clear()
         return Closer(lambda: self._forget(self._subscribers, ident))
 
     def has_subscribers(self, key: str) -> bool:
@@ -96,6 +110,7 @@ class MemoryNetwork:
     def _forget(self, table: dict[int, Any], ident: int) -> None:
         with self._lock:
             table.pop(ident, None)
+            self._targets.clear()
 
 
 def _call_liveliness(callback: LivelinessCallback, key: str, *, alive: bool) -> None:
@@ -111,6 +126,10 @@ class _MemoryPublisher:
 
     def put(self, payload: bytes) -> None:
         self._network.deliver(self._key, payload, self._encoding)
+
+    def put_decoded(self, payload: bytes, message: object) -> None:
+        """``put``, handing in-process subscribers the message itself (see RawSample)."""
+        self._network.deliver(self._key, payload, self._encoding, message)
 
     def has_subscribers(self) -> bool:
         return self._network.has_subscribers(self._key)

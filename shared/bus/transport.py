@@ -48,6 +48,10 @@ class RawSample(NamedTuple):
     encoding: str
     recv_ns: int  # wall clock at reception
     recv_mono_ns: int  # monotonic clock at reception
+    #: In one process only (the memory transport): the message the payload encodes, which
+    #: a typed subscriber of that model takes instead of decoding (messages are immutable:
+    #: frozen, with private read-only arrays). Never set by Zenoh.
+    message: object | None = None
 
 
 class Closeable(Protocol):

@@ -60,6 +60,10 @@ class Publisher(Generic[M]):
         self.key = key
         self._bus = bus
         self._raw = bus.transport.publisher(key, codec.encoding_for(topic.model), bus.qos(topic))
+        #: The memory transport's in-process path: subscribers share the (immutable) message.
+        self._put_decoded: Callable[[bytes, object], None] | None = getattr(
+            self._raw, "put_decoded", None
+        )
         self._seq = 0
         self._lock = threading.Lock()
         self.counters = bus.counters(key, "out")
@@ -79,7 +83,10 @@ class Publisher(Generic[M]):
         payload = codec.encode(message)
         if len(payload) > codec.MAX_PAYLOAD_BYTES:
             raise ValueError(f"{self.key}: {len(payload)} bytes exceeds the payload limit")
-        self._raw.put(payload)
+        if self._put_decoded is not None:
+            self._put_decoded(payload, message)
+        else:
+            self._raw.put(payload)
         self.counters.count += 1
         self.counters.last_mono_ns = self._bus.clock.monotonic_ns()
 
@@ -180,11 +187,13 @@ class _TypedFeed:
         if codec.schema_id_of(raw.encoding) != self.schema_id:
             self.counters.reject(codec.RejectReason.UNKNOWN_SCHEMA)
             return
-        try:
-            message = codec.decode(self.model, raw.payload)
-        except codec.DecodeError as exc:
-            self.counters.reject(exc.reason)
-            return
+        message = raw.message
+        if type(message) is not self.model:
+            try:
+                message = codec.decode(self.model, raw.payload)
+            except codec.DecodeError as exc:
+                self.counters.reject(exc.reason)
+                return
         self.counters.count += 1
         self.counters.last_mono_ns = raw.recv_mono_ns
         for deliver in list(self.readers):
