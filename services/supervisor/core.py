@@ -190,7 +190,9 @@ class ArmLimits(_Section):
 
 class AxisLimits(_Section):
     fob_speed_m_s: float = Field(default=0.01, gt=0.0, le=0.1)
-    et_speed_m_s: float = Field(default=0.01, gt=0.0, le=0.1)
+    et_speed_m_s: float = Field(
+        default=0.02, gt=0.0, le=0.1, description="railroading over the FOB as its guide"
+    )
     fallback_speed_scale: float = Field(default=0.5, gt=0.0, le=1.0, description="without MPC")
     unsure_speed_scale: float = Field(
         default=0.3,

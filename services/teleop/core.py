@@ -98,7 +98,7 @@ class Mapping(BaseModel):
     )
     advance_sign: Literal[-1, 1] = Field(default=1, description="stick sign that advances")
     fob_speed_m_s: float = Field(default=0.01, gt=0.0, le=0.05, description="FOB at full gain")
-    et_speed_m_s: float = Field(default=0.01, gt=0.0, le=0.05, description="ET at full gain")
+    et_speed_m_s: float = Field(default=0.02, gt=0.0, le=0.05, description="ET at full gain")
     retract_button: int | None = Field(default=0, ge=0, lt=32)
     retract_speed_m_s: float = Field(default=0.005, gt=0.0, le=0.05)
     waypoint_buttons: dict[int, str] = Field(

@@ -24,6 +24,7 @@ from bris.services.teleop.core import (
 MS = 1_000_000
 PERIOD_NS = 20 * MS  # 50 Hz
 FAST = {"max_accel_m_s2": 10.0, "max_decel_m_s2": 20.0}  # no rate limit within one step
+ET_M_S = Mapping().et_speed_m_s  # the ET tube at full stick and gain
 
 
 def joy(
@@ -295,7 +296,7 @@ PHASE_TABLE = [
     (Phase.TARGET_REACHED, "baseline", 0.0, None, 0.01, None),
     (Phase.FOB_HOLD, "mpc", 0.0, 0.0, None, None),
     (Phase.FOB_HOLD, "baseline", 0.0, None, None, None),
-    (Phase.RAILROADING, "mpc", 0.0, 0.0, None, 0.01),
+    (Phase.RAILROADING, "mpc", 0.0, 0.0, None, ET_M_S),
     (Phase.FOB_WITHDRAWAL, "baseline", 0.0, None, 0.01, None),
     (Phase.ARM_RETRACTION, "mpc", 0.05, 0.0, None, None),
 ]
@@ -343,7 +344,7 @@ def test_leaving_the_fob_phase_stops_the_fob_axis_once() -> None:
 def test_stale_input_stops_a_moving_axis() -> None:
     drive = Driver(steering="baseline")
     drive.core.on_phase(Phase.RAILROADING)
-    assert drive.step(joy(FWD)).et_axis == LinearRequest(0.01)
+    assert drive.step(joy(FWD)).et_axis == LinearRequest(ET_M_S)
     drive.now += 10**9  # a second without input
     out = drive.step()
     assert out.stale and out.et_axis == LinearRequest(None) and out.target == "et"
