@@ -23,6 +23,7 @@ def _experiment(args: argparse.Namespace) -> int:
         as_json=args.json,
         perception_backend=args.backend,
         paper=args.protocol == "paper",
+        resume=args.resume,
     )
 
 
@@ -58,6 +59,11 @@ def add_commands(
     )
     experiment.add_argument(
         "--out", type=Path, default=None, help="write trials.json, report.md and plots here"
+    )
+    experiment.add_argument(
+        "--resume",
+        action="store_true",
+        help="go on with the trials already in --out (trials.jsonl): run only the rest",
     )
     experiment.add_argument("--json", action="store_true", help="one JSON object on stdout")
     experiment.set_defaults(handler=_experiment)

@@ -8,8 +8,11 @@ visual guidance (the ablation). ``paper`` is the paper's: 24 standard + 24 const
 guided trials, and 8 + 8 of each comparison (the paper's 16-trial ablation).
 
 Trials run in worker processes (``--jobs``, default: the machine's cores), each in lockstep
-and so reproducible whatever the load. :func:`summarise` turns the results into the JSON
-the issue names; :mod:`~bris.services.trials.report` writes the Markdown report.
+and so reproducible whatever the load. With ``--out`` each result is appended to
+``trials.jsonl`` the moment it is in, so an interrupted run loses nothing and ``--resume``
+runs only the trials not yet there. A trial that raises is reported and the rest go on.
+:func:`summarise` turns the results into the JSON the issue names;
+:mod:`~bris.services.trials.report` writes the Markdown report.
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ import os
 import statistics
 import sys
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
@@ -84,23 +87,62 @@ def _run_one(spec: TrialSpec) -> TrialResult:
     return run_trial(spec)
 
 
-def run_trials(specs: Sequence[TrialSpec], jobs: int) -> list[TrialResult]:
-    """Every trial, in worker processes; progress on stderr; results in spec order."""
-    results: dict[int, TrialResult] = {}
+#: Each finished trial, one JSON object a line, in the ``--out`` folder.
+RESULTS_FILE = "trials.jsonl"
+
+
+def spec_key(spec: TrialSpec) -> tuple[str, int, str]:
+    return (spec.airway, spec.seed, spec.condition)
+
+
+def load_results(path: Path) -> dict[tuple[str, int, str], TrialResult]:
+    """The trials already in a results file (a cut-off last line is ignored)."""
+    out: dict[tuple[str, int, str], TrialResult] = {}
+    if not path.exists():
+        return out
+    for line in path.read_text(encoding="utf-8").splitlines():
+        try:
+            result = TrialResult.from_json(json.loads(line))
+        except (ValueError, TypeError, KeyError):
+            continue  # the line a killed run was writing
+        out[result.key] = result
+    return out
+
+
+def run_trials(
+    specs: Sequence[TrialSpec],
+    jobs: int,
+    results_path: Path | None = None,
+    run: Callable[[TrialSpec], TrialResult] = _run_one,
+) -> tuple[list[TrialResult], list[str]]:
+    """Every trial not already in ``results_path``, in worker processes (``run``: a
+    module-level function), each result appended there as it comes; progress on stderr.
+    Returns the results in spec order and the trials that raised (described)."""
+    known = load_results(results_path) if results_path is not None else {}
+    todo = [s for s in specs if spec_key(s) not in known]
+    if known:
+        print(f"bris experiment: {len(specs) - len(todo)} trials already done", file=sys.stderr)
+    errors: list[str] = []
     began = time.monotonic()
     with ProcessPoolExecutor(max_workers=max(1, jobs)) as pool:
-        futures = {pool.submit(_run_one, spec): i for i, spec in enumerate(specs)}
+        futures = {pool.submit(run, spec): spec for spec in todo}
         for done, future in enumerate(as_completed(futures), start=1):
-            i = futures[future]
-            results[i] = future.result()
-            r = results[i]
+            spec = futures[future]
+            where = f"{spec.airway} seed {spec.seed} {spec.condition}"
+            stamp = f"[{done}/{len(todo)} {time.monotonic() - began:6.0f} s]"
+            try:
+                r = future.result()
+            except Exception as exc:  # one broken trial must not cost the others
+                errors.append(f"{where}: {type(exc).__name__}: {exc}")
+                print(f"{stamp} {where}: ERROR {type(exc).__name__}: {exc}", file=sys.stderr)
+                continue
+            known[r.key] = r
+            if results_path is not None:
+                with results_path.open("a", encoding="utf-8") as f:
+                    f.write(json.dumps(r.to_json()) + "\n")
             verdict = "ok" if r.success else f"FAILED ({r.final_phase})"
-            print(
-                f"[{done}/{len(specs)} {time.monotonic() - began:6.0f} s] {r.airway} seed "
-                f"{r.seed} {r.condition}: {verdict}",
-                file=sys.stderr,
-            )
-    return [results[i] for i in range(len(specs))]
+            print(f"{stamp} {where}: {verdict}", file=sys.stderr)
+    return [known[spec_key(s)] for s in specs if spec_key(s) in known], errors
 
 
 def _mean(values: Iterable[float | None]) -> float | None:
@@ -186,6 +228,7 @@ def main(
     as_json: bool,
     perception_backend: str | None,
     paper: bool = False,
+    resume: bool = False,
 ) -> int:
     from bris.services.sim.airway import AirwaySpecError, load_spec
     from bris.services.trials.report import write_report
@@ -212,21 +255,34 @@ def main(
             print(f"bris experiment: {exc}", file=sys.stderr)
             return 2
     specs = protocol.specs()
+    results_path = None if out_dir is None else out_dir / RESULTS_FILE
+    if results_path is not None:
+        results_path.parent.mkdir(parents=True, exist_ok=True)
+        if results_path.exists() and not resume:
+            print(
+                f"bris experiment: {results_path} exists: --resume to go on with it, or "
+                "another --out",
+                file=sys.stderr,
+            )
+            return 2
     print(
         f"bris experiment: {len(specs)} trials ({protocol.guided} guided, {protocol.baseline} "
         f"baseline, {protocol.unguided} unguided per airway) on {', '.join(protocol.airways)}",
         file=sys.stderr,
     )
-    results = run_trials(specs, jobs or os.cpu_count() or 1)
+    results, errors = run_trials(specs, jobs or os.cpu_count() or 1, results_path)
     summary = summarise(results)
+    summary["planned_trials"] = len(specs)
+    summary["errors"] = errors
     if out_dir is not None:
-        out_dir.mkdir(parents=True, exist_ok=True)
         (out_dir / "trials.json").write_text(
             json.dumps([r.to_json() for r in results], indent=1), encoding="utf-8"
         )
         report = write_report(out_dir, summary, results, PAPER)
         summary["report"] = str(report)
         print(f"bris experiment: report {report}", file=sys.stderr)
+    for error in errors:
+        print(f"bris experiment: trial raised: {error}", file=sys.stderr)
     if as_json:
         print(json.dumps(summary))
     else:

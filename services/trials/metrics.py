@@ -80,6 +80,18 @@ class TrialResult:
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
 
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> TrialResult:
+        """The inverse of :meth:`to_json` (JSON turns the timeline's tuples into lists)."""
+        fields = dict(data)
+        fields["phase_timeline"] = [(float(t), str(p)) for t, p in fields["phase_timeline"]]
+        return cls(**fields)
+
+    @property
+    def key(self) -> tuple[str, int, str]:
+        """Which trial this is: (airway, seed, condition)."""
+        return (self.airway, self.seed, self.condition)
+
 
 def _onsets(flags: list[bool]) -> int:
     return sum(1 for before, now in zip([False, *flags], flags, strict=False) if now and not before)

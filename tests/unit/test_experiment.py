@@ -2,14 +2,25 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
 import pytest
 
-from bris.services.trials.experiment import PAPER, Protocol, paper_protocol, summarise
+from bris.services.trials.experiment import (
+    PAPER,
+    RESULTS_FILE,
+    Protocol,
+    load_results,
+    main,
+    paper_protocol,
+    run_trials,
+    summarise,
+)
 from bris.services.trials.metrics import TrialResult
 from bris.services.trials.report import write_report
+from bris.services.trials.trial import TrialSpec
 
 
 def result(condition: str, seed: int, airway: str = "standard", **kw: Any) -> TrialResult:
@@ -91,3 +102,49 @@ def test_report_sets_each_figure_beside_the_papers(tmp_path: Path) -> None:
     assert "| wall contacts without guidance | +100% | +52% |" in text
     assert "constrained seed 2: ended in navigation" in text
     assert (tmp_path / "experiment.png").stat().st_size > 10_000
+
+
+def flaky_run(spec: TrialSpec) -> TrialResult:
+    """A stand-in trial (a worker process runs it): seed 2 breaks."""
+    if spec.seed == 2:
+        raise RuntimeError("the simulator fell over")
+    return result(spec.condition, spec.seed, spec.airway)
+
+
+def steady_run(spec: TrialSpec) -> TrialResult:
+    return result(spec.condition, spec.seed, spec.airway)
+
+
+def test_results_are_kept_as_they_come_and_a_resume_runs_only_the_rest(tmp_path: Path) -> None:
+    specs = [TrialSpec("standard", seed) for seed in range(4)]
+    path = tmp_path / RESULTS_FILE
+    results, errors = run_trials(specs, 2, path, run=flaky_run)
+    assert [r.seed for r in results] == [0, 1, 3]
+    assert len(errors) == 1 and "seed 2" in errors[0] and "fell over" in errors[0]
+    assert len(path.read_text().splitlines()) == 3  # on disk before the run ended
+    results, errors = run_trials(specs, 2, path, run=steady_run)
+    assert [r.seed for r in results] == [0, 1, 2, 3] and errors == []
+    assert len(path.read_text().splitlines()) == 4  # only seed 2 ran again
+    assert load_results(path)[("standard", 1, "guided")] == result("guided", 1)
+
+
+def test_a_cut_off_last_line_is_ignored(tmp_path: Path) -> None:
+    path = tmp_path / RESULTS_FILE
+    path.write_text(json.dumps(result("guided", 1).to_json()) + "\n" + '{"airway": "sta')
+    assert list(load_results(path)) == [("standard", 1, "guided")]
+
+
+def test_an_existing_results_file_needs_resume(tmp_path: Path) -> None:
+    (tmp_path / RESULTS_FILE).write_text("")
+    code = main(
+        airways=["standard"],
+        trials=1,
+        seed=0,
+        baseline=0,
+        unguided=0,
+        jobs=1,
+        out_dir=tmp_path,
+        as_json=True,
+        perception_backend=None,
+    )
+    assert code == 2
