@@ -87,6 +87,14 @@ def write_report(
             f"{_fmt(row['depth_mae_mm'], '{:.1f}')} | {_fmt(row['time_to_intubate_s'], '{:.0f}')} |"
         )
     failures = [r for r in results if r.condition == "guided" and not r.success]
+    planned = summary.get("planned_trials")
+    done = summary["trials"] + summary["baseline_trials"] + summary["ablation_trials"]
+    missing = (
+        [f"**Incomplete: {done} of the {planned} planned trials are in.**", ""]
+        if planned is not None and done < planned
+        else []
+    )
+    errors = [f"- {e}" for e in summary.get("errors", [])]
     failed = [
         f"- {r.airway} seed {r.seed}: ended in {r.final_phase}, ET "
         f"{_fmt(r.final_et_carina_mm, '{:.1f}')} mm above the carina; faults: "
@@ -101,6 +109,7 @@ def write_report(
             f"{summary['ablation_trials']} unguided repeats (same airway and seed), in lockstep.",
             "Definitions: `bris.services.trials.metrics`.",
             "",
+            *missing,
             table(summary, paper),
             "",
             *per_airway,
@@ -111,6 +120,7 @@ def write_report(
             "",
             *(failed or ["none"]),
             "",
+            *(["## Trials that raised", "", *errors, ""] if errors else []),
         ]
     )
     path = out_dir / "report.md"

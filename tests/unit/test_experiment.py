@@ -148,3 +148,11 @@ def test_an_existing_results_file_needs_resume(tmp_path: Path) -> None:
         perception_backend=None,
     )
     assert code == 2
+
+
+def test_the_report_says_when_trials_are_missing_or_raised(tmp_path: Path) -> None:
+    results = [result("guided", 1), result("guided", 2)]
+    summary = summarise(results) | {"planned_trials": 5, "errors": ["standard seed 3: boom"]}
+    text = write_report(tmp_path, summary, results, PAPER).read_text()
+    assert "Incomplete: 2 of the 5 planned trials" in text
+    assert "## Trials that raised" in text and "seed 3: boom" in text
