@@ -56,7 +56,9 @@ class Protocol:
     perception_backend: str | None = None
 
     def specs(self) -> list[TrialSpec]:
-        out: list[TrialSpec] = []
+        """Every trial, interleaved across airways and conditions (a guided trial first,
+        then its repeats): a run stopped part-way still holds a bit of every comparison."""
+        groups: list[list[TrialSpec]] = []
         for a, airway in enumerate(self.airways):
             seeds = [self.seed + 1000 * a + i for i in range(self.guided)]
             runs: list[tuple[Condition, list[int]]] = [
@@ -65,16 +67,19 @@ class Protocol:
                 ("unguided", seeds[: self.unguided]),
             ]
             for condition, chosen in runs:
-                out += [
-                    TrialSpec(
-                        airway=airway,
-                        seed=s,
-                        condition=condition,
-                        perception_backend=self.perception_backend,
-                    )
-                    for s in chosen
-                ]
-        return out
+                groups.append(
+                    [
+                        TrialSpec(
+                            airway=airway,
+                            seed=s,
+                            condition=condition,
+                            perception_backend=self.perception_backend,
+                        )
+                        for s in chosen
+                    ]
+                )
+        longest = max((len(g) for g in groups), default=0)
+        return [g[i] for i in range(longest) for g in groups if i < len(g)]
 
 
 def paper_protocol(seed: int = 0, perception_backend: str | None = None) -> Protocol:

@@ -156,3 +156,11 @@ def test_the_report_says_when_trials_are_missing_or_raised(tmp_path: Path) -> No
     text = write_report(tmp_path, summary, results, PAPER).read_text()
     assert "Incomplete: 2 of the 5 planned trials" in text
     assert "## Trials that raised" in text and "seed 3: boom" in text
+
+
+def test_the_protocol_interleaves_so_a_partial_run_covers_every_comparison() -> None:
+    first = paper_protocol().specs()[:6]
+    assert {(s.airway, s.condition) for s in first} == {
+        (a, c) for a in ("standard", "constrained") for c in ("guided", "baseline", "unguided")
+    }
+    assert first[0].condition == "guided" and first[1].seed == first[0].seed  # its repeat
