@@ -16,6 +16,7 @@ Default values are adult anatomy; the comments name their ranges.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from dataclasses import dataclass
@@ -421,20 +422,40 @@ class AirwayGeometry:
     def has_branch(self, name: str) -> bool:
         return any(b.name == name for b in self.branches)
 
+    @functools.cached_property
+    def _branch_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The branches' starts, directions (B, 3) and lengths (B,), for :meth:`locate`."""
+        if not self.branches:
+            empty = np.zeros((0, 3))
+            return empty, empty.copy(), np.zeros(0)
+        return (
+            np.array([b.start_m for b in self.branches], dtype=np.float64),
+            np.array([b.direction for b in self.branches], dtype=np.float64),
+            np.array([b.length_m for b in self.branches], dtype=np.float64),
+        )
+
     def locate(self, point_m: np.ndarray) -> AirwayLocation:
         """Where a point is: the nearest path (main or a branch) and distances along it."""
         point = np.asarray(point_m, dtype=np.float64)
-        offsets = np.linalg.norm(self.centreline_m - point, axis=1)
-        index = int(np.argmin(offsets))
+        # Squared distances, one square root: this runs several times a control step.
+        diff = self.centreline_m - point
+        squares = np.einsum("ij,ij->i", diff, diff)
+        index = int(np.argmin(squares))
         best = AirwayLocation(
             path="main",
             s_m=float(self.arclength_m[index]),
-            off_axis_m=float(offsets[index]),
+            off_axis_m=math.sqrt(float(squares[index])),
             carina_distance_m=float(self.carina_s_m - self.arclength_m[index]),
         )
-        for branch in self.branches:
-            t = float(np.clip((point - branch.start_m) @ branch.direction, 0.0, branch.length_m))
-            off = float(np.linalg.norm(point - branch.point(t)))
+        starts, directions, lengths = self._branch_arrays
+        if not len(lengths):
+            return best
+        rel = point - starts
+        along = np.clip(np.einsum("ij,ij->i", rel, directions), 0.0, lengths)
+        away = rel - along[:, None] * directions
+        offs = np.sqrt(np.einsum("ij,ij->i", away, away))
+        for k, branch in enumerate(self.branches):
+            t, off = float(along[k]), float(offs[k])
             if t > 0.0 and off < best.off_axis_m:
                 # Past the carina in a bronchus; the oesophagus never leads to it.
                 distance = math.inf if branch.name == "oesophagus" else -t

@@ -17,7 +17,8 @@ left, +z cranial; the patient lies supine, so gravity is -x):
   world-fixed bodies by 2 cm cells (the broadphase then prunes by cell). The hypopharynx
   floor is a cap with two holes, the laryngeal inlet anterior and the oesophageal inlet
   posterior, so an oesophageal misplacement is possible. The glottis is a diaphragm with the
-  rima glottidis (apex anterior, ``rima_length_m`` x ``rima_width_m``) cut out, bounded by two
+  rima glottidis (apex anterior, ``rima_length_m`` x ``rima_width_m``) cut out (a wall thick,
+  so the carriage's push cannot drive the FOB through it), bounded by two
   vocal-cord capsules, arytenoids at its posterior corners; the epiglottis is a flap leaning
   back over the inlet by ``epiglottis_tilt_deg``; the tongue base bulges into the bend by
   ``tongue_intrusion_m`` (plus a mild natural bulge). Contacts: solref 4 ms, solimp 0.95-0.99
@@ -25,7 +26,8 @@ left, +z cranial; the patient lies supine, so gravity is -x):
 - Each bronchus' medial wall runs through the carina point of the geometry along the
   bronchus direction, so the ridge is where ground truth puts distance 0; at the ridge each
   bronchus fills its half of the trachea (an oval) and widens to its own radius over 12 mm;
-  it continues 30 mm past its spec length (narrowing) before the model closes it.
+  it continues 30 mm past its spec length (narrowing) before the model closes it. Dead ends
+  (bronchi, oesophagus) are capped ``END_CAP_THICKNESS_M`` thick where nothing lies behind.
 - What the cameras see is a separate smooth mesh of the inner surface (no collision) with a
   procedural mucosa texture (mottling, vessels); tracheal cartilage rings are C-shaped
   ridges of 0.5 mm on that mesh, open over the posterior membranous wall, and pale bands in
@@ -39,7 +41,9 @@ centreline from 25 mm outside the incisors round the oropharyngeal bend, its exi
 the laryngeal axis (moved toward the palate where the tongue would press into it). Its
 collision is four plates round the bend only (along the straight oral axis the FOB runs
 straight anyway), frictionless (a lubricated PTFE-like lining: condim 1, which also keeps
-the contact solver small); the mouthpiece camera sits at its exit.
+the contact solver small); the mouthpiece camera sits at its exit. Outside the mouth the
+same bore goes on straight as the rig's anti-buckling guide to the carriage
+(``GUIDE_OUTER_X_M``): unguided, the carriage's push buckled the free span out of the mouth.
 
 FOB (OD 6 mm, ID 4 mm, ``I = pi (OD^4 - ID^4)/64 = 5.11e-11 m^4``): a chain of capsules with
 two hinges per link, as in CathSim, of ``simulated_length_m`` (0.35 m: what is inside and
@@ -851,13 +855,24 @@ def wall_boxes(layout: AirwayLayout) -> list[Box]:
 
 CHANNEL_RING_M = 0.015
 CHANNEL_BOX_WIDTH_M = 0.0105
+#: The anti-buckling guide: a straight tube of the channel's bore on the oral axis from the
+#: channel's outer end out to this x (m; past the chain's base at the axis' lower limit), as
+#: a rig guides the FOB between its insertion carriage and the mouthpiece. Unguided, the
+#: carriage's push (up to its force limit) buckled the free span sideways out of the mouth
+#: (Euler: about 27 N over 10 cm of the Pebax 7233 shaft) and dragged it through the walls.
+GUIDE_OUTER_X_M = 0.40
+#: The guide's boxes are this long (ring spacing; few, long boxes: it is straight).
+GUIDE_RING_M = 0.05
+
+
 #: Collision of the channel starts this far before the oropharyngeal bend: along the straight
 #: oral axis the FOB runs straight anyway (the channel is drawn from outside the mouth).
 CHANNEL_COLLIDE_BEFORE_BEND_M = 0.012
 
 
 def channel_boxes(layout: AirwayLayout) -> list[Box]:
-    """The mouthpiece channel's wall (rigid plastic) round the bend, as boxes."""
+    """The mouthpiece channel's wall (rigid plastic) round the bend, and the straight guide
+    outside the mouth (:data:`GUIDE_OUTER_X_M`), as boxes."""
     channel = layout.channel
     imported = layout.geometry.imported
     oral_end = layout.geometry.spec.oral_length_m if imported is None else imported.oral_end_s_m
@@ -873,7 +888,25 @@ def channel_boxes(layout: AirwayLayout) -> list[Box]:
         channel.semi_p_m[keep],
         channel.semi_l_m[keep],
     )
-    return _tube_boxes(part, CHANNEL_RING_M, CHANNEL_BOX_WIDTH_M, CHANNEL_WALL_M, None)
+    boxes = _tube_boxes(part, CHANNEL_RING_M, CHANNEL_BOX_WIDTH_M, CHANNEL_WALL_M, None)
+    start = channel.centre_m[0]
+    tangent = channel.tangent[0]  # into the mouth
+    length = float(GUIDE_OUTER_X_M - start[0]) / max(1e-6, float(-tangent[0]))
+    if length <= 0.0:
+        return boxes
+    t = np.linspace(length, 0.0, max(2, math.ceil(length / 0.001) + 1))
+    count = len(t)
+    guide = Lumen(
+        "mouthpiece",
+        length - t,
+        start[None, :] - t[:, None] * tangent[None, :],
+        np.tile(tangent, (count, 1)),
+        np.tile(channel.axis_p[0], (count, 1)),
+        np.tile(channel.axis_l[0], (count, 1)),
+        np.full(count, channel.semi_p_m[0]),
+        np.full(count, channel.semi_l_m[0]),
+    )
+    return _tube_boxes(guide, GUIDE_RING_M, CHANNEL_BOX_WIDTH_M, CHANNEL_WALL_M, None) + boxes
 
 
 def _tube_boxes(
@@ -934,16 +967,30 @@ def _cap_grid(lumen: Lumen, k: int, tile: float) -> tuple[np.ndarray, np.ndarray
     return points, uu, vv
 
 
+#: The lumens whose far end is a dead end of the model.
+DEAD_ENDS = ("oesophagus", "right_bronchus", "left_bronchus")
+#: Dead ends (the far ends of the bronchi and the oesophagus) are capped this thick: the
+#: carriage's push on a tip driven into one must not get it through.
+END_CAP_THICKNESS_M = 0.02
+
+
 def _cap_boxes(layout: AirwayLayout, lumen: Lumen, k: int) -> list[Box]:
     outward = lumen.tangent[k] * (1.0 if k > 0 else -1.0)
     points, _, _ = _cap_grid(lumen, k, CAP_TILE_M)
     probe = points + outward * 0.001
     inside_other = layout.depth_inside_m(probe, exclude=lumen.name)
-    half = (0.6 * CAP_TILE_M, 0.6 * CAP_TILE_M, 0.5 * WALL_THICKNESS_M)
+    thickness = np.full(len(points), WALL_THICKNESS_M)
+    if k > 0 and lumen.name in DEAD_ENDS:
+        # each tile as thick as it can be with no other lumen behind it (the party wall)
+        for candidate in (0.5 * END_CAP_THICKNESS_M, END_CAP_THICKNESS_M):
+            behind = points + outward * (candidate + WALL_THICKNESS_M)
+            clear = layout.depth_inside_m(behind, exclude=lumen.name) <= -WALL_THICKNESS_M
+            thickness = np.where(clear, candidate, thickness)
     out = []
-    for point, depth in zip(points, inside_other, strict=True):
+    for point, depth, thick in zip(points, inside_other, thickness, strict=True):
         if depth > 0.0:
             continue
+        half = (0.6 * CAP_TILE_M, 0.6 * CAP_TILE_M, 0.5 * float(thick))
         out.append(
             Box(
                 point + outward * half[2],
@@ -967,9 +1014,12 @@ def _glottis_boxes(layout: AirwayLayout) -> list[Box]:
     p_coord, l_coord = rel @ rima.axis_p, rel @ rima.axis_l
     outside = rima.outside_distance_m(p_coord, l_coord)
     down = lumen.tangent[k]
-    half = (0.6 * CAP_TILE_M, 0.6 * CAP_TILE_M, 0.75e-3)
+    # The diaphragm's upper face 0.75 mm above the rima's plane, as before; it reaches a wall
+    # thickness down (it was 1.5 mm thick, and the carriage pushed the FOB through it).
+    half = (0.6 * CAP_TILE_M, 0.6 * CAP_TILE_M, 0.5 * WALL_THICKNESS_M)
+    shift = down * (half[2] - 0.75e-3)
     return [
-        Box(point, rima.axis_p, np.cross(down, rima.axis_p), half, "glottis")
+        Box(point + shift, rima.axis_p, np.cross(down, rima.axis_p), half, "glottis")
         for point, dist in zip(points, outside, strict=True)
         if dist > 2.0 * CORD_RADIUS_M + 0.6e-3
     ]

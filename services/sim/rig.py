@@ -15,7 +15,9 @@ outputs, with the units and frames between them. Pure: no threads, no ptys, no c
   carriage set point comes back as the board's measured position - unless the carriage
   lags its set point by more than ``stall_error_m`` (the screw's force limit is reached in
   contact), when the carriage's real position comes back instead and the board loses those
-  steps, as a stalled stepper does.
+  steps, as a stalled stepper does. If the world says the screw pushes with all it has
+  (``carriage_stalled``: the stepper's pull-out thrust), the board also reports it as its
+  driver would (StallGuard): the axis faults STALL, stops and loses homing until a RESET.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from typing import Protocol
 
 from bris.services.sim.wire.stepper_board import StepperBoard
 from bris.services.sim.wire.xm430 import Servo
+from bris.shared.wire import stepper as p
 
 UM_PER_M = 1e6
 FOB_AXIS, ET_AXIS = 0, 1
@@ -117,6 +120,9 @@ class RigCoupling:
         actual = self.world.insertion_m
         if abs(actual - measured) > self.stall_error_m:
             measured = actual
+            axis = board.axes[FOB_AXIS]
+            if getattr(self.world, "carriage_stalled", False) and axis.fault is p.Fault.NONE:
+                board.inject_fault(FOB_AXIS, p.Fault.STALL)
         board.set_measured_position(FOB_AXIS, self.fob_frame.to_machine_um(measured))
         if len(board.axes) > ET_AXIS:
             board.set_measured_position(

@@ -51,6 +51,7 @@ from bris.services.sim.wire.pty_device import PtyDevice
 from bris.services.sim.wire.serve_stepper import board_config
 from bris.services.sim.wire.stepper_board import StepperBoard
 from bris.services.sim.world import Camera, RenderState, SimWorld
+from bris.shared.bus import Publisher
 from bris.shared.service import LoopConfig, Runtime, ServiceDefinition
 
 log = logging.getLogger("bris.sim")
@@ -256,25 +257,34 @@ class SimNode:
         due = round((target_s - self.world.time_s) / self.world.timestep_s)
         return min(max(due, 0), CATCH_UP_FACTOR * self.substeps)
 
+    def _send(self, publisher: Publisher[Any], **fields: Any) -> None:
+        """Publish stamped from the node's clock (a manual clock in lockstep), as the frames
+        are: not from whatever clock the bus was built with."""
+        header = publisher.header().model_copy(
+            update={"stamp_ns": self._clock.now_ns(), "mono_ns": self._clock.monotonic_ns()}
+        )
+        publisher.publish(publisher.topic.model(header=header, **fields))
+
     def _publish(self) -> None:
         world, t = self.world, self.world.time_s
         if self.shape.due(t):
             points = self.shape.sample(world.backbone_m(), t)
             tip = world.tip_state()
-            self._backbone.send(points_m=points)
-            self._tip.send(position_m=points[-1].copy(), velocity_m_s=tip.velocity_m_s)
+            self._send(self._backbone, points_m=points)
+            self._send(self._tip, position_m=points[-1].copy(), velocity_m_s=tip.velocity_m_s)
         if self._truth_due.due(t):
             truth = world.truth(include_et=True)
-            self._truth.send(**truth.message_fields())
+            self._send(self._truth, **truth.message_fields())
             et = truth.et_contacts
             if et is not None:
-                self._contacts.send(
+                self._send(
+                    self._contacts,
                     **contact_fields(
                         truth.contacts,
                         et,
                         world.contacts("mouthpiece"),
                         world.et_contacts("mouthpiece"),
-                    )
+                    ),
                 )
         if self.frames is None:
             return

@@ -4,8 +4,9 @@
 rig's devices take, its outputs what they report:
 
 - the FOB insertion lead screw (a stepper: stiff position control of the carriage, 20 kN/m,
-  60 N at most) and the ET tube's (kinematic), each as a position goal or a velocity, the set
-  point following at the screw's top speed (5 cm/s);
+  60 N at most, where it stalls: :attr:`SimWorld.carriage_stalled`) and the ET tube's
+  (kinematic), each as a position goal or a velocity, the set point following at the screw's
+  top speed (5 cm/s);
 - four XM430-W210 servos in current control: goal current and torque enable in, present
   position / velocity / current out (:meth:`servo_state`), for the Dynamixel emulator. The
   motor and cable are an ODE inside MuJoCo (output inertia, viscous and Coulomb friction,
@@ -125,6 +126,8 @@ class _Axis:
             self.target_m += max(-move, min(move, error))
 
 
+#: The FOB carriage counts as stalled at this fraction of the screw's force limit.
+STALL_FRACTION = 0.99
 #: The ET tube's track is the FOB tip's path sampled every this much of insertion.
 TRACK_STEP_M = 0.001
 
@@ -225,6 +228,7 @@ class SimWorld:
         #: ET tip at axis 0: this far behind the FOB tip at its axis 0, along the FOB.
         self.et_home_gap_m = 0.02
         self._renderer: _Renderer | None = None
+        self._chain_paths: dict[str, _ChainPath] = {}
         self.reset()
         self._static_xpos = {k: self.data.geom_xpos[v].copy() for k, v in self._static_sets.items()}
 
@@ -243,12 +247,17 @@ class SimWorld:
         #: (FOB axis position, tip position) each time the FOB went deeper than before: the
         #: track the ET tube follows once it is past the FOB's tip.
         self._tip_track: list[tuple[float, np.ndarray]] = []
+        self._deepest: tuple[float, np.ndarray] = (-math.inf, np.zeros(3))
         self._record_track()
 
     def _record_track(self) -> None:
         depth = float(self.data.qpos[self._insert_qpos])
         if not self._tip_track or depth > self._tip_track[-1][0] + TRACK_STEP_M:
             self._tip_track.append((depth, self.data.site_xpos[self._tip_site].copy()))
+            self._deepest = self._tip_track[-1]
+        elif depth > self._deepest[0]:
+            # the deepest point, between samples: the track reaches as far as the tip went
+            self._deepest = (depth, self.data.site_xpos[self._tip_site].copy())
 
     # ------------------------------------------------------------------ time and stepping
     @property
@@ -341,6 +350,18 @@ class SimWorld:
         return self._fob_axis.target_m
 
     @property
+    def carriage_force_n(self) -> float:
+        """The FOB lead screw's push on the carriage now (N; + inserts). It saturates at the
+        screw's stall force, ``fob.carriage_force_limit_n``."""
+        return float(self.data.actuator_force[self._insert_act])
+
+    @property
+    def carriage_stalled(self) -> bool:
+        """Whether the FOB lead screw pushes (or pulls) with all it has: a stepper there
+        loses steps."""
+        return abs(self.carriage_force_n) >= STALL_FRACTION * self.fob.carriage_force_limit_n
+
+    @property
     def et_position_m(self) -> float:
         """Present ET axis position (m; the tube is driven kinematically)."""
         return self._et_axis.target_m
@@ -417,6 +438,8 @@ class SimWorld:
         # withdrawn through it, or the tube railroaded beyond it), then straight on.
         along = s - total + self.insertion_m  # the FOB axis position that tip track needs
         track = self._tip_track
+        if track and self._deepest[0] > track[-1][0]:
+            track = [*track, self._deepest]
         if track and along <= track[-1][0]:
             depths = np.array([t[0] for t in track])
             points = np.array([t[1] for t in track])
@@ -432,22 +455,38 @@ class SimWorld:
         """Contacts of the FOB with the airway (walls, cords, epiglottis) or with the
         mouthpiece channel now: count and normal forces (N)."""
         d = self.data
-        count = 0
-        total = 0.0
-        largest = 0.0
-        force = np.zeros(6)
+        n = d.ncon
+        if n == 0:
+            return ContactSummary(count=0, total_normal_n=0.0, max_normal_n=0.0)
+        con = d.contact  # each attribute access builds an array: read each once, as lists
+        geom1, geom2 = con.geom1[:n].tolist(), con.geom2[:n].tolist()
         fob = self._fob_geoms
         other = self._airway_geoms if against == "airway" else self._mouthpiece_geoms
-        for i in range(d.ncon):
-            g1, g2 = int(d.contact.geom1[i]), int(d.contact.geom2[i])
-            if not ((g1 in fob and g2 in other) or (g2 in fob and g1 in other)):
-                continue
-            mujoco.mj_contactForce(self.model, d, i, force)
-            normal = abs(float(force[0]))
-            count += 1
-            total += normal
-            largest = max(largest, normal)
-        return ContactSummary(count=count, total_normal_n=total, max_normal_n=largest)
+        chosen = [
+            i
+            for i, (g1, g2) in enumerate(zip(geom1, geom2, strict=True))
+            if (g1 in fob and g2 in other) or (g2 in fob and g1 in other)
+        ]
+        if not chosen:
+            return ContactSummary(count=0, total_normal_n=0.0, max_normal_n=0.0)
+        normals: list[float] = []
+        if self.model.opt.cone == mujoco.mjtCone.mjCONE_PYRAMIDAL:
+            # mj_contactForce's normal force: the sum of the contact's pyramid edge forces
+            # (one row for a frictionless contact)
+            address, dim = con.efc_address[:n].tolist(), con.dim[:n].tolist()
+            force = d.efc_force
+            for i in chosen:
+                a = address[i]
+                rows = 2 * (dim[i] - 1) if dim[i] > 1 else 1
+                normals.append(abs(float(force[a : a + rows].sum())) if a >= 0 else 0.0)
+        else:
+            out = np.zeros(6)
+            for i in chosen:
+                mujoco.mj_contactForce(self.model, d, i, out)
+                normals.append(abs(float(out[0])))
+        return ContactSummary(
+            count=len(chosen), total_normal_n=math.fsum(normals), max_normal_n=max(normals)
+        )
 
     def et_contacts(self, against: Literal["airway", "mouthpiece"] = "airway") -> ContactSummary:
         """Contacts of the ET tube with the airway (walls, cords, epiglottis) or with the
@@ -493,9 +532,12 @@ class SimWorld:
     def lumen_target_m(self, lookahead_m: float = 0.015) -> np.ndarray:
         """The airway centreline point ``lookahead_m`` ahead of the tip (beyond the carina,
         along the tracheal axis): where an operator who knows the anatomy would aim."""
-        g = self.geometry
         tip = self.data.site_xpos[self._tip_site]
-        where = g.locate(tip)
+        return self._lumen_target_from(self.geometry.locate(tip), lookahead_m)
+
+    def _lumen_target_from(self, where: AirwayLocation, lookahead_m: float) -> np.ndarray:
+        """:meth:`lumen_target_m` for the tip located at ``where``."""
+        g = self.geometry
         ahead = (where.s_m if where.path == "main" else g.carina_s_m) + lookahead_m
         if ahead <= g.carina_s_m:
             return np.asarray(g.point_at(ahead), dtype=np.float64)
@@ -545,28 +587,17 @@ class SimWorld:
         """Pose the FOB kinematically along the airway, its tip ``tip_s_m`` along the main
         centreline (or that far into ``branch`` past its start). For pictures only: it sets
         joint positions directly, which is not physics."""
-        path = self._path(branch)
+        chain = self._chain_path(branch)
+        path = chain.path
         total = float(self._link_s[-1])
         lengths = np.diff(self._link_s)
         target = tip_s_m
         if branch != "main":
             # arc along the path (from the incisors) of the branch point tip_s_m past its start
             b = self.geometry.branch(branch)
-            seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
-            arc = np.concatenate(([0.0], np.cumsum(seg)))
-            incisor = float(arc[int(np.argmin(np.linalg.norm(path, axis=1)))])
             nearest = int(np.argmin(np.linalg.norm(path - b.point(tip_s_m), axis=1)))
-            target = float(arc[nearest]) - incisor
-        low, high = target - total - 0.05, target - 0.5 * total
-        base_s = 0.5 * (low + high)
-        nodes = np.empty((0, 3))
-        for _ in range(60):
-            base_s = 0.5 * (low + high)
-            nodes, tip_reached = _walk_chain(path, base_s, lengths)
-            if tip_reached < target:
-                low = base_s
-            else:
-                high = base_s
+            target = float(chain.arc[nearest]) - chain.incisor
+        nodes = _solve_chain_base(chain, target, lengths, total)
         home_base_x = self.fob.home_tip_x_m + total
         self.data.qpos[self._insert_qpos] = home_base_x - nodes[0][0]
         here = float(self.data.qpos[self._insert_qpos])
@@ -580,6 +611,13 @@ class SimWorld:
         self._et_axis.target_m = self._et_axis.goal_m = et
         self._et_axis.velocity_m_s = 0.0
         mujoco.mj_forward(self.model, self.data)
+
+    def _chain_path(self, branch: str) -> _ChainPath:
+        """The path the chain is laid on for ``branch`` (built once per world)."""
+        cached = self._chain_paths.get(branch)
+        if cached is None:
+            cached = self._chain_paths[branch] = _ChainPath(self._path(branch))
+        return cached
 
     def _path(self, branch: str) -> np.ndarray:
         g = self.geometry
@@ -701,32 +739,120 @@ def _walk_chain(path: np.ndarray, base_s: float, lengths: np.ndarray) -> tuple[n
     """Chain nodes on ``path`` (polyline, 1 mm steps from outside the mouth) with the base at
     arc ``base_s`` from the incisors, each node a link length (chord) beyond the last; and the
     tip's arc from the incisors."""
-    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
-    arc = np.concatenate(([0.0], np.cumsum(seg)))
-    incisor = float(arc[int(np.argmin(np.linalg.norm(path, axis=1)))])
-    s = base_s + incisor
-    node = _polyline_at(path, arc, np.array([s]))[0]
-    nodes = [node]
-    index = int(np.searchsorted(arc, s))
-    for length in lengths:
-        while index < len(path) - 1 and np.linalg.norm(path[index] - node) < length:
-            index += 1
-        # refine between index-1 and index
-        a, b = path[max(index - 1, 0)], path[index]
-        lo, hi = 0.0, 1.0
-        for _ in range(30):
-            mid = 0.5 * (lo + hi)
-            if np.linalg.norm(a + mid * (b - a) - node) < length:
-                lo = mid
-            else:
-                hi = mid
-        node = a + lo * (b - a)
-        if np.linalg.norm(node - nodes[-1]) < 0.5 * length:  # ran off the path: go straight
-            direction = nodes[-1] - nodes[-2] if len(nodes) > 1 else np.array([-1.0, 0, 0])
-            node = nodes[-1] + length * direction / np.linalg.norm(direction)
-        nodes.append(node)
-        s = float(arc[max(index - 1, 0)] + lo * seg[min(max(index - 1, 0), len(seg) - 1)])
-    return np.array(nodes), s - incisor
+    return _ChainPath(path).walk(base_s, lengths)
+
+
+#: :meth:`SimWorld.place_along_airway` lays the chain's tip within this of its target arc.
+PLACE_TOLERANCE_M = 1e-9
+
+
+def _solve_chain_base(
+    chain: _ChainPath, target_m: float, lengths: np.ndarray, total_m: float
+) -> np.ndarray:
+    """Chain nodes with the tip at arc ``target_m`` (from the incisors) along the path.
+
+    The tip's arc grows with the base's almost one for one (the links are chords of a gently
+    curved path), so a secant iteration from "chords = arcs" lands within
+    :data:`PLACE_TOLERANCE_M` in a few walks; where it does not (the tip off the path's end)
+    a bisection over the same bracket as before decides."""
+    low, high = target_m - total_m - 0.05, target_m - 0.5 * total_m
+    base = min(high, max(low, target_m - total_m))
+    nodes, reached = chain.walk(base, lengths)
+    previous: tuple[float, float] | None = None
+    for _ in range(12):
+        error = reached - target_m
+        if abs(error) <= PLACE_TOLERANCE_M:
+            return nodes
+        slope = 1.0
+        if previous is not None and previous[0] != base:
+            slope = (reached - previous[1]) / (base - previous[0])
+            if not 0.5 <= slope <= 2.0:
+                break  # not the smooth, monotonic case: bisect
+        previous = (base, reached)
+        base = min(high, max(low, base - error / slope))
+        nodes, reached = chain.walk(base, lengths)
+    for _ in range(60):
+        base = 0.5 * (low + high)
+        nodes, reached = chain.walk(base, lengths)
+        if reached < target_m:
+            low = base
+        else:
+            high = base
+    return nodes
+
+
+class _ChainPath:
+    """A polyline the FOB chain is laid on (:meth:`SimWorld.place_along_airway`), with its
+    arc lengths precomputed: :meth:`walk` lays the nodes, each a chord of its link's length
+    beyond the last, solving each chord on its path segment in closed form."""
+
+    def __init__(self, path: np.ndarray) -> None:
+        self.path = path
+        self.seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+        self.arc = np.concatenate(([0.0], np.cumsum(self.seg)))
+        self.incisor = float(self.arc[int(np.argmin(np.linalg.norm(path, axis=1)))])
+        #: plain floats: the walk is a short scalar loop
+        self._points: list[list[float]] = path.tolist()
+
+    def walk(self, base_s: float, lengths: np.ndarray) -> tuple[np.ndarray, float]:
+        path, arc, seg, pts = self.path, self.arc, self.seg, self._points
+        last = len(path) - 1
+        s = base_s + self.incisor
+        index = int(np.searchsorted(arc, s))
+        node: list[float] = _polyline_at(path, arc, np.array([s]))[0].tolist()
+        nodes = [node]
+        for length in lengths.tolist():
+            px, py, pz = node
+            limit = length * length
+
+            def far2(k: int, px: float = px, py: float = py, pz: float = pz) -> float:
+                q = pts[k]
+                return (q[0] - px) ** 2 + (q[1] - py) ** 2 + (q[2] - pz) ** 2
+
+            while index < last and far2(index) < limit:
+                index += 1
+            k = max(index - 1, 0)
+            a, b = pts[k], pts[index]
+            # |a + t (b - a) - node| = length: the larger root of a convex quadratic in t,
+            # which is negative at t = 0 and not at t = 1 (the segment crosses the sphere).
+            dx, dy, dz = b[0] - a[0], b[1] - a[1], b[2] - a[2]
+            ex, ey, ez = a[0] - px, a[1] - py, a[2] - pz
+            qa = dx * dx + dy * dy + dz * dz
+            qb = 2.0 * (dx * ex + dy * ey + dz * ez)
+            qc = ex * ex + ey * ey + ez * ez - limit
+            if qa > 0.0 and qc < 0.0 and qa + qb + qc >= 0.0:
+                t = (-qb + math.sqrt(qb * qb - 4.0 * qa * qc)) / (2.0 * qa)
+                t = min(1.0, max(0.0, t))
+            else:  # off the end of the path, or a degenerate segment: as far as it goes
+                t = _chord_bisect(a, b, node, length)
+            new = [a[0] + t * dx, a[1] + t * dy, a[2] + t * dz]
+            gap = math.dist(new, node)
+            if gap < 0.5 * length:  # ran off the path: go straight
+                if len(nodes) > 1:
+                    prev = nodes[-2]
+                    direction = [node[i] - prev[i] for i in range(3)]
+                else:
+                    direction = [-1.0, 0.0, 0.0]
+                norm = math.sqrt(sum(c * c for c in direction))
+                new = [node[i] + length * direction[i] / norm for i in range(3)]
+            nodes.append(new)
+            node = new
+            s = float(arc[k] + t * seg[min(k, len(seg) - 1)])
+        return np.array(nodes), s - self.incisor
+
+
+def _chord_bisect(a: list[float], b: list[float], node: list[float], length: float) -> float:
+    """The largest ``t`` in [0, 1) found by bisection with ``|a + t (b - a) - node| < length``
+    (the general case of :meth:`_ChainPath.walk`'s closed form)."""
+    lo, hi = 0.0, 1.0
+    for _ in range(30):
+        mid = 0.5 * (lo + hi)
+        point = [a[i] + mid * (b[i] - a[i]) for i in range(3)]
+        if math.dist(point, node) < length:
+            lo = mid
+        else:
+            hi = mid
+    return lo
 
 
 def _bezier(a: np.ndarray, control: np.ndarray, b: np.ndarray, step_m: float = 0.001) -> np.ndarray:
@@ -957,14 +1083,18 @@ class CentrelineAutopilot:
     def update(self, dt_s: float) -> np.ndarray:
         """Set the tendon currents; the pointing error (up, right) in rad."""
         w = self.world
-        tip = w.tip_state()
-        where = w.geometry.locate(tip.position_m)
-        direction = w.lumen_target_m(self.lookahead_m) - tip.position_m
+        # the tip's pose only (no velocity): the rotation's columns are image left, image up
+        # and forward (TipState)
+        position = w.data.site_xpos[w._tip_site]
+        rotation = w.data.xmat[w._tip_body].reshape(3, 3)
+        where = w.geometry.locate(position)
+        direction = w._lumen_target_from(where, self.lookahead_m) - position
         direction = direction / np.linalg.norm(direction)
+        forward = float(direction @ rotation[:, 2])
         error = np.array(
             [
-                math.atan2(float(direction @ tip.image_up), float(direction @ tip.forward)),
-                math.atan2(float(direction @ tip.image_right), float(direction @ tip.forward)),
+                math.atan2(float(direction @ rotation[:, 1]), forward),
+                math.atan2(float(direction @ -rotation[:, 0]), forward),
             ]
         )
         if where.path == "main" and where.s_m < self._channel_exit_s:

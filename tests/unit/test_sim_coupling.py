@@ -26,6 +26,7 @@ class FakeWorld:
     et_goal_m: float = 0.0
     lag_m: float = 0.0  # carriage behind its set point
     stepped: int = 0
+    carriage_stalled: bool = False  # the screw pushes with all it has
 
     def step(self, n: int = 1) -> None:
         self.stepped += n
@@ -153,6 +154,24 @@ def test_a_carriage_far_behind_its_set_point_stalls_the_board() -> None:
     coupling.step(current_mode_servos(), board, 10)
     assert board.position_um(0) == pytest.approx(28_000.0)
     assert world.stepped == 20
+
+
+def test_a_carriage_at_the_screws_force_limit_faults_the_axis_stall() -> None:
+    """Lagging in contact below the stall force loses steps quietly (compliance); at the
+    screw's force limit the stepper stalls and the board reports it, as StallGuard would."""
+    world = FakeWorld()
+    board = StepperBoard(board_config([2000.0, 2000.0]))
+    board.axes[0].homed = True
+    board.set_measured_position(0, 32_000.0)
+    coupling = RigCoupling(world, stall_error_m=0.001)
+    world.lag_m = 0.004
+    coupling.step(current_mode_servos(), board, 10)
+    assert board.axes[0].fault is wire.Fault.NONE
+    world.carriage_stalled = True
+    coupling.step(current_mode_servos(), board, 10)
+    assert board.axes[0].fault is wire.Fault.STALL
+    assert not board.axes[0].homed
+    assert board.status().axes[0].fault is wire.Fault.STALL
 
 
 def test_velocity_command_on_the_board_advances_the_world_axis() -> None:
