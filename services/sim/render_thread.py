@@ -26,8 +26,8 @@ log = logging.getLogger("bris.sim.render")
 
 #: Clock readings (wall ns, monotonic ns) of the instant a snapshot shows, or None.
 Stamp = tuple[int, int] | None
-#: A frame is delivered as (camera, RGB, depth, the state it shows, its stamp).
-FrameSink = Callable[[Camera, np.ndarray, np.ndarray, RenderState, Stamp], None]
+#: A frame is delivered as (camera, RGB, depth or None, the state it shows, its stamp).
+FrameSink = Callable[[Camera, np.ndarray, np.ndarray | None, RenderState, Stamp], None]
 
 
 @dataclass
@@ -60,9 +60,13 @@ class RenderWorker:
         height_px: int,
         name: str = "sim-render",
         startup_timeout_s: float = 60.0,
+        with_depth: bool = True,
     ) -> None:
         self._model = world.model
         self._sink = sink
+        #: False: RGB only (the sink gets None for depth): the depth read-back costs as
+        #: much again on a CPU renderer.
+        self.with_depth = with_depth
         self.width_px, self.height_px = width_px, height_px
         self.stats = RenderStats()
         self._lock = threading.Lock()
@@ -117,9 +121,15 @@ class RenderWorker:
         try:
             while (request := self._next()) is not None:
                 began = time.monotonic()
-                rgb, depth = view.render(
-                    request.state, request.camera, self.width_px, self.height_px
-                )
+                depth: np.ndarray | None = None
+                if self.with_depth:
+                    rgb, depth = view.render(
+                        request.state, request.camera, self.width_px, self.height_px
+                    )
+                else:
+                    rgb = view.render_rgb(
+                        request.state, request.camera, self.width_px, self.height_px
+                    )
                 self._sink(request.camera, rgb, depth, request.state, request.stamp)
                 with self._lock:
                     self.stats.frames += 1

@@ -159,6 +159,7 @@ class SimNode:
                 self._send_frame,
                 width_px=config.camera_width_px,
                 height_px=config.camera_height_px,
+                with_depth=False,  # the frames carry no depth
             )
         try:
             for link in (config.dynamixel_link, config.stepper_link):
@@ -299,7 +300,7 @@ class SimNode:
         self,
         view: Camera,
         rgb: np.ndarray,
-        depth: np.ndarray,
+        depth: np.ndarray | None,
         state: RenderState,
         stamp: tuple[int, int] | None,
     ) -> None:

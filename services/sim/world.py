@@ -650,6 +650,14 @@ class SimWorld:
         self._place_et_segments()
         return self._renderer.render(self.data, camera, width, height)
 
+    def render_rgb(self, camera: Camera = "tip", width: int = 256, height: int = 256) -> np.ndarray:
+        """RGB only (uint8, H x W x 3), as :meth:`render` gives it: reading back and
+        converting the depth buffer costs as much again on a CPU renderer."""
+        if self._renderer is None:
+            self._renderer = _Renderer(self.model)
+        self._place_et_segments()
+        return self._renderer.render_rgb(self.data, camera, width, height)
+
     def render_state(self) -> RenderState:
         """What a picture of the rig now needs, copied: for rendering elsewhere (another
         thread, an :class:`OffscreenView`) while the physics goes on."""
@@ -904,10 +912,7 @@ class OffscreenView:
         self.data = mujoco.MjData(self.model)
         self._renderer = _Renderer(self.model)
 
-    def render(
-        self, state: RenderState, camera: Camera = "tip", width: int = 256, height: int = 256
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """RGB (uint8, H x W x 3) and depth (float32 metres), as :meth:`SimWorld.render`."""
+    def _pose(self, state: RenderState) -> None:
         m, d = self.model, self.data
         d.qpos[:] = state.qpos
         d.mocap_pos[:] = state.mocap_pos
@@ -917,7 +922,20 @@ class OffscreenView:
         mujoco.mj_comPos(m, d)
         mujoco.mj_camlight(m, d)
         mujoco.mj_tendon(m, d)
-        return self._renderer.render(d, camera, width, height)
+
+    def render(
+        self, state: RenderState, camera: Camera = "tip", width: int = 256, height: int = 256
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """RGB (uint8, H x W x 3) and depth (float32 metres), as :meth:`SimWorld.render`."""
+        self._pose(state)
+        return self._renderer.render(self.data, camera, width, height)
+
+    def render_rgb(
+        self, state: RenderState, camera: Camera = "tip", width: int = 256, height: int = 256
+    ) -> np.ndarray:
+        """RGB only, as :meth:`SimWorld.render_rgb`."""
+        self._pose(state)
+        return self._renderer.render_rgb(self.data, camera, width, height)
 
     def close(self) -> None:
         self._renderer.close()
@@ -955,9 +973,8 @@ class _Renderer:
             option.sitegroup[:] = 0
             self._options[camera] = option
 
-    def render(
-        self, data: mujoco.MjData, camera: Camera, width: int, height: int
-    ) -> tuple[np.ndarray, np.ndarray]:
+    def _draw(self, data: mujoco.MjData, camera: Camera, width: int, height: int) -> mujoco.MjrRect:
+        """The scene drawn into the offscreen buffer; the rectangle to read back."""
         model = self.model
         if width > model.vis.global_.offwidth or height > model.vis.global_.offheight:
             raise ValueError(
@@ -982,9 +999,24 @@ class _Renderer:
         )
         rect = mujoco.MjrRect(0, 0, width, height)
         mujoco.mjr_render(rect, self._scene, self._context)
+        return rect
+
+    def render_rgb(
+        self, data: mujoco.MjData, camera: Camera, width: int, height: int
+    ) -> np.ndarray:
+        rect = self._draw(data, camera, width, height)
+        rgb = np.empty((height, width, 3), dtype=np.uint8)
+        mujoco.mjr_readPixels(rgb, None, rect, self._context)
+        return np.ascontiguousarray(np.flipud(rgb))
+
+    def render(
+        self, data: mujoco.MjData, camera: Camera, width: int, height: int
+    ) -> tuple[np.ndarray, np.ndarray]:
+        rect = self._draw(data, camera, width, height)
         rgb = np.empty((height, width, 3), dtype=np.uint8)
         depth = np.empty((height, width), dtype=np.float32)
         mujoco.mjr_readPixels(rgb, depth, rect, self._context)
+        model = self.model
         extent = model.stat.extent
         near = np.float32(model.vis.map.znear * extent)
         far = np.float32(model.vis.map.zfar * extent)

@@ -184,7 +184,7 @@ class LockstepRig:
         if self._state.due(now_ns):
             self._send_state()
         if self._camera.due(now_ns):
-            rgb, _ = w.render("tip", c.camera_width_px, c.camera_height_px)
+            rgb = w.render_rgb("tip", c.camera_width_px, c.camera_height_px)
             self._out["fob"].send(
                 camera=m.CameraId.FOB,
                 encoding=m.ImageEncoding.JPEG,

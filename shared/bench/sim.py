@@ -27,16 +27,30 @@ import math
 import os
 import sys
 import time
+from collections.abc import Callable
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 from bris.services.sim.airway import load_spec
 from bris.services.sim.render_thread import RenderWorker
 from bris.services.sim.sensors import ShapeSensor, endoscope_image
-from bris.services.sim.world import CentrelineAutopilot, RenderState, SimWorld
+from bris.services.sim.world import Camera, CentrelineAutopilot, RenderState, SimWorld
 
 DEFAULT_SECONDS = 8.0
 RENDER_SIZE_PX = 256
+TIP: tuple[Camera, int, int] = ("tip", RENDER_SIZE_PX, RENDER_SIZE_PX)
+
+
+def _render_rate(render: Callable[[], object], seconds: float) -> tuple[int, float, float]:
+    """Frames rendered in about ``seconds``, with the wall and CPU seconds they took."""
+    frames = 0
+    start_wall, start_cpu = time.perf_counter(), time.process_time()
+    while time.perf_counter() - start_wall < seconds:
+        render()
+        frames += 1
+    return frames, time.perf_counter() - start_wall, time.process_time() - start_cpu
+
+
 APPROACH_LIMIT_S = 30.0  # simulated
 INSERT_M_S = 0.03
 HOLD_STROKE_M = 0.005  # in and out by this much while measuring, at 0.25 Hz
@@ -53,13 +67,15 @@ def _service_loop(world: SimWorld, seconds: float, threaded: bool) -> tuple[floa
     frames = [0]
 
     def sink(
-        camera: str, rgb: np.ndarray, depth: np.ndarray, state: RenderState, stamp: object
+        camera: str, rgb: np.ndarray, depth: np.ndarray | None, state: RenderState, stamp: object
     ) -> None:
         endoscope_image(rgb, rng)
         frames[0] += 1
 
     worker = (
-        RenderWorker(world, sink, width_px=RENDER_SIZE_PX, height_px=RENDER_SIZE_PX)
+        RenderWorker(
+            world, sink, width_px=RENDER_SIZE_PX, height_px=RENDER_SIZE_PX, with_depth=False
+        )
         if threaded
         else None
     )
@@ -78,7 +94,7 @@ def _service_loop(world: SimWorld, seconds: float, threaded: bool) -> tuple[floa
                 if worker is not None:
                     worker.submit("tip", world.render_state())
                 else:
-                    rgb, _ = world.render("tip", RENDER_SIZE_PX, RENDER_SIZE_PX)
+                    rgb = world.render_rgb(*TIP)
                     endoscope_image(rgb, rng)
                     frames[0] += 1
             steps += 1
@@ -135,13 +151,10 @@ def run(seconds: float) -> dict[str, float | int | str]:
 
     _progress(f"rendering the tip camera at {RENDER_SIZE_PX}x{RENDER_SIZE_PX}")
     world.render("tip", RENDER_SIZE_PX, RENDER_SIZE_PX)  # context and first frame
-    frames = 0
-    start_wall, start_cpu = time.perf_counter(), time.process_time()
-    while time.perf_counter() - start_wall < min(3.0, max(1.0, 0.4 * seconds)):
-        world.render("tip", RENDER_SIZE_PX, RENDER_SIZE_PX)
-        frames += 1
-    render_wall = time.perf_counter() - start_wall
-    render_cpu = time.process_time() - start_cpu
+    render_s = min(3.0, max(1.0, 0.4 * seconds))
+    # the camera's frames (RGB only), then with the metric depth beside (snapshots, eval)
+    frames, render_wall, render_cpu = _render_rate(lambda: world.render_rgb(*TIP), render_s)
+    frames_d, wall_d, _ = _render_rate(lambda: world.render(*TIP), render_s)
 
     loop_s = min(3.0, max(1.0, 0.4 * seconds))
     _progress(f"the service's step, camera inline then on the render thread, {loop_s:.0f} s each")
@@ -154,6 +167,7 @@ def run(seconds: float) -> dict[str, float | int | str]:
         "render_fps": round(frames / render_wall, 1),
         "realtime_factor_cpu": round(sim_s / cpu_s, 3),
         "render_fps_cpu": round(frames / render_cpu, 1),
+        "render_fps_with_depth": round(frames_d / wall_d, 1),
         "timestep_s": world.timestep_s,
         "sim_s": round(sim_s, 3),
         "wall_s": round(wall_s, 3),

@@ -198,6 +198,7 @@ def test_render_gives_sane_rgb_and_metric_depth(world: SimWorld) -> None:
     assert float(depth.max()) < 0.3  # the lumen is closed: no ray escapes
     centre = depth[30:50, 38:58].mean()
     assert centre > depth[:10].mean()  # looking down the lumen: far in the middle
+    assert np.array_equal(world.render_rgb("tip", 96, 80), rgb)  # the camera's RGB-only path
     assert rgb.std() > 5.0
     assert rgb[30:50, 38:58].mean() < rgb[:10].mean()  # the lumen ahead is dark
     for camera in ("mouthpiece", "overview", "cutaway"):
