@@ -50,7 +50,10 @@ def add_commands(
         "--backend", default="tiny", help="tiny, depth-anything-small, depth-anything-base, oracle"
     )
     ev.add_argument(
-        "--seeds", type=_seeds, default=[0, 1, 2], help="comma-separated (default 0,1,2)"
+        "--seeds",
+        type=_seeds,
+        default=None,
+        help="comma-separated (default: the held-out seeds, docs/perception.md)",
     )
     ev.add_argument("--cache", type=Path, default=None, help="keep rendered frames here (reused)")
     ev.add_argument("--json", action="store_true", help="one JSON object on stdout")
@@ -72,9 +75,22 @@ def add_commands(
     )
     train.add_argument("--frames", type=int, default=640, help="frames to render (default 640)")
     train.add_argument("--seeds", type=int, default=8, help="seeds per airway (default 8)")
-    train.add_argument("--epochs", type=int, default=10, help="epochs (default 10)")
+    train.add_argument("--epochs", type=int, default=10, help="epochs (default 10; 0: render only)")
     train.add_argument("--out", type=Path, default=None, help="weights file to write")
-    train.add_argument("--data", type=Path, default=None, help="npz of frames: reuse or save")
+    train.add_argument(
+        "--init", type=Path, default=None, help="start from these weights (a fine-tune)"
+    )
+    train.add_argument(
+        "--data",
+        type=Path,
+        action="append",
+        default=None,
+        help="npz of frames (repeatable): those present are reused, the first missing one "
+        "receives the frames rendered now",
+    )
+    train.add_argument(
+        "--first-seed", type=int, default=1000, help="first training seed (1000-1999)"
+    )
     train.add_argument("--json", action="store_true", help="one JSON object on stdout")
     train.set_defaults(
         handler=lambda a: _call(
@@ -85,6 +101,8 @@ def add_commands(
             out=a.out,
             data=a.data,
             as_json=a.json,
+            first_seed=a.first_seed,
+            init=a.init,
         )
     )
     bench = bench_sub.add_parser(

@@ -71,9 +71,12 @@ class ZoneParams(_Params):
 
     zone3_below_m: float = Field(default=0.010, gt=0.0, le=0.05)
     zone2_below_m: float = Field(default=0.050, gt=0.0, le=0.2)
-    #: Zone III is entered this much early: a safety bias (a true Zone III frame is never
-    #: called Zone II because of a small estimation error).
-    zone3_margin_m: float = Field(default=0.0015, ge=0.0, le=0.01)
+    #: Zone III may be entered this much early: a safety bias against calling a true Zone III
+    #: frame Zone II. Off by default: on the development airways the tiny backend's
+    #: distance near the carina reads 1-3 mm short (a bias toward Zone III already), no
+    #: Zone III frame was called II without it, and 1.5 mm cost 8 correct Zone II frames of 813
+    #: (docs/perception.md). Set it for a backend that reads long near the carina.
+    zone3_margin_m: float = Field(default=0.0, ge=0.0, le=0.01)
     hysteresis_m: float = Field(default=0.002, ge=0.0, le=0.02)
 
     @model_validator(mode="after")
@@ -134,6 +137,24 @@ class PerceptionParams(_Params):
     lumen_top_fraction: float = Field(default=0.03, gt=0.0, lt=0.5)
     lumen_blur: float = Field(default=0.04, gt=0.0, lt=0.5, description="sigma, of the width")
     min_advance_confidence: float = Field(default=0.5, ge=0.0, le=1.0)
+    #: No carina yet, the lumen's far end beyond the placement window: Zone I at this
+    #: confidence (enough to advance: the way ahead is open and the window not reached).
+    far_lumen_confidence: float = Field(default=0.6, ge=0.0, le=1.0)
+    #: No carina yet and the odometry alone puts the tip short of the placement window (the
+    #: carina lies at least ``carina.min_incisors_to_carina_m`` past the axis' zero): Zone I,
+    #: at this confidence - below ``min_advance_confidence`` by default, since anatomy says
+    #: where the carina is not, not that the way ahead is open (the pharynx's bend, a wall).
+    anatomy_confidence: float = Field(default=0.4, ge=0.0, le=1.0)
+    #: The far end of the lumen without the carina resolved: per backend, how much farther
+    #: than the carina it reads when the carina is ``zones.zone2_below_m`` away (the
+    #: bronchi beyond it, and a network's compressed far field), calibrated on development
+    #: airways (docs/perception.md). The far end over this ratio stands in for the carina's
+    #: distance in the zone logic (hysteresis included): Zone I beyond the window, Zone II
+    #: inside it - never Zone III, and no distance is reported. Backends not named: 1.
+    far_end_ratio: dict[str, float] = Field(default_factory=lambda: {"tiny": 1.10})
+    #: A far end nearer than this (after the ratio) is no lumen (a wall, a bend): unknown.
+    far_end_min_m: float = Field(default=0.025, ge=0.0, le=0.2)
+    far_end_confidence: float = Field(default=0.4, ge=0.0, le=1.0)
     cue_table: dict[Zone, Cue] = Field(
         default_factory=lambda: {
             Zone.I: Cue.ADVANCE,
@@ -514,9 +535,12 @@ class Assessment:
 class PerceptionCore:
     """Per frame: depth map (+ odometry) → assessment. Holds the tracker and the zone state."""
 
-    def __init__(self, params: PerceptionParams, metric: bool = False) -> None:
+    def __init__(
+        self, params: PerceptionParams, metric: bool = False, backend: str | None = None
+    ) -> None:
         self.params = params
         self.metric = metric
+        self.far_end_ratio = params.far_end_ratio.get(backend or "", 1.0)
         scale = params.scale
         self.tracker = CarinaTracker(
             scale,
@@ -525,6 +549,15 @@ class PerceptionCore:
         )
         self.zones = ZoneClassifier(params.zones)
         self._last_s: float | None = None
+
+    def _anatomical_lower_bound(self, insertion_m: float | None) -> float | None:
+        """The least tip-to-carina distance anatomy allows at this insertion, when that is
+        beyond the placement window (with the hysteresis' margin), else None."""
+        if insertion_m is None:
+            return None
+        z = self.params.zones
+        least = self.params.carina.min_incisors_to_carina_m - insertion_m
+        return least if least >= z.zone2_below_m + z.hysteresis_m else None
 
     def bad_frame(self, problem: str) -> Assessment:
         return Assessment(None, Zone.UNKNOWN, Cue.NONE, None, None, 0.0, False, problem)
@@ -584,9 +617,21 @@ class PerceptionCore:
         else:
             # No carina in view and no fix yet: the lumen's far end says only "beyond the
             # placement window" (Zone I) when it is deep enough; no distance is reported,
-            # a saturated far field is not a measurement.
-            distance = frame_distance if frame_distance >= p.zones.zone2_below_m else None
-            confidence = 0.6 if distance is not None else 0.0
+            # a saturated far field is not a measurement. Short of any adult carina by the
+            # odometry (the pharynx, the upper trachea), anatomy says Zone I too.
+            reach = self._anatomical_lower_bound(insertion_m)
+            far = frame_distance / self.far_end_ratio
+            z = p.zones
+            if far >= z.zone2_below_m:
+                distance, confidence = far, p.far_lumen_confidence
+            elif reach is not None:
+                distance, confidence = reach, p.anatomy_confidence
+            elif far >= p.far_end_min_m:
+                # inside the window by the far end: Zone II (never III without the carina)
+                distance = max(far, z.zone3_below_m + z.zone3_margin_m + z.hysteresis_m)
+                confidence = p.far_end_confidence
+            else:
+                distance, confidence = None, 0.0
             seen = False
         zone = self.zones.update(distance, carina_seen=seen)
         if zone is Zone.UNKNOWN:

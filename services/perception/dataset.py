@@ -54,6 +54,7 @@ class Sample:
     zone: Zone
     insertion_m: float  # FOB axis position (the LINEAR_STATE odometry)
     trachea_start_carina_m: float
+    supraglottic: bool = False  # the tip above the glottis (pharynx): no carina in reach
 
 
 def airway_for_seed(name: str, seed: int, variation: float) -> AirwaySpec:
@@ -65,18 +66,37 @@ def airway_for_seed(name: str, seed: int, variation: float) -> AirwaySpec:
     return varied(spec.model_copy(update={"variation": variation, "seed": seed}))
 
 
+#: Supraglottic stations of an evaluation: every ``PHARYNX_STEP_M`` from this far above the
+#: glottis down to ``PHARYNX_LOW_M`` above it - the laryngopharynx, where the laryngeal inlet
+#: and the oesophagus entrance side by side look like a carina (a false one was seen there in
+#: a trial); the truth there is Zone I with no carina.
+PHARYNX_HIGH_M = 0.035
+PHARYNX_LOW_M = 0.010
+PHARYNX_STEP_M = 0.005
+
+
 def insertion_stations(
-    world: SimWorld, step_m: float, start_above_carina_m: float
+    world: SimWorld, step_m: float, start_above_carina_m: float, pharynx: bool = True
 ) -> list[Station]:
-    """Stations along insertion: from ``start_above_carina_m`` above the carina (no higher than
-    just above the glottis) down to the carina, then into the right main bronchus."""
+    """Stations along insertion: (with ``pharynx``) a few above the glottis, then from
+    ``start_above_carina_m`` above the carina (no higher than just above the glottis) down to
+    the carina, then into the right main bronchus."""
     g = world.geometry
     start = max(g.glottis_s_m - 0.005, g.carina_s_m - start_above_carina_m)
+    above = (
+        np.arange(
+            g.glottis_s_m - PHARYNX_HIGH_M, g.glottis_s_m - PHARYNX_LOW_M + 1e-9, PHARYNX_STEP_M
+        )
+        if pharynx
+        else np.zeros(0)
+    )
     main = np.arange(start, g.carina_s_m - 0.002 + 1e-9, step_m)
     bronchus = np.arange(0.004, 0.016 + 1e-9, 2 * step_m)
-    return [Station("main", float(s)) for s in main] + [
-        Station("right_bronchus", float(t)) for t in bronchus
-    ]
+    return (
+        [Station("main", float(s)) for s in above]
+        + [Station("main", float(s)) for s in main]
+        + [Station("right_bronchus", float(t)) for t in bronchus]
+    )
 
 
 def perturb_tip(world: SimWorld, rng: np.random.Generator, sigma_rad: float, joints: int) -> None:
@@ -145,4 +165,5 @@ def render_sequence(
                 zone=truth.zone,
                 insertion_m=world.insertion_m,
                 trachea_start_carina_m=float(g.carina_s_m - g.trachea_start_s_m),
+                supraglottic=station.path == "main" and station.s_m < g.glottis_s_m,
             )

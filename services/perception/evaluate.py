@@ -19,7 +19,10 @@ exactly as the service would. Figures:
   the simulator's depth (the definition: the robust maximum-depth point), at the frame's size;
 - frames/s of backend + core on this machine (rendering excluded).
 
-The seeds default to 0, 1, 2, disjoint from the training seeds (1000 and up).
+Seeds: training uses 1000-1999; development (looked at while tuning the method) 0-2 and
+2000-2999; the default, :data:`HELD_OUT_SEEDS`, is the held-out set. Each insertion starts with
+a few frames above the glottis (the pharynx), scored as Zone I with no carina
+(``supraglottic_zone_i``, ``false_carina``).
 """
 
 from __future__ import annotations
@@ -39,6 +42,11 @@ from bris.services.perception.dataset import Sample, render_sequence
 from bris.services.sim.airway import AirwaySpecError
 
 ZONES = (Zone.I, Zone.II, Zone.III, Zone.UNKNOWN)
+#: Bumped when the evaluation's stations change (a cache of older renders is not reused).
+CACHE_VERSION = "v2"
+#: The evaluation's default seeds: the held-out set, never used in training (1000-1999) or in
+#: developing the method (0-2 and 2000-2999, looked at while tuning; docs/perception.md).
+HELD_OUT_SEEDS = (100, 101, 102)
 MAE_RANGE_M = (0.0, 0.10)
 
 
@@ -51,6 +59,8 @@ class FrameResult:
     zone_estimate: Zone
     lumen_error_px: float
     seconds: float
+    supraglottic: bool = False  # the tip above the glottis
+    carina_detected: bool = False  # the core saw a carina in this frame
 
 
 def run_sequence(
@@ -61,7 +71,7 @@ def run_sequence(
     from bris.schemas.messages import CameraId, ImageEncoding, ImageFrame
     from bris.services.perception.core import check_frame
 
-    core = PerceptionCore(params, metric=backend.metric)
+    core = PerceptionCore(params, metric=backend.metric, backend=backend.name)
     out: list[FrameResult] = []
     for sample in samples:
         height, width = sample.rgb.shape[:2]
@@ -101,6 +111,8 @@ def run_sequence(
                 result.zone,
                 error,
                 seconds,
+                supraglottic=getattr(sample, "supraglottic", False),
+                carina_detected=result.carina_detected,
             )
         )
     return out
@@ -127,6 +139,7 @@ def summarise(results: list[FrameResult]) -> dict[str, object]:
     }
     correct = sum(1 for r in results if r.zone_truth is r.zone_estimate)
     seconds = sum(r.seconds for r in results)
+    above = [r for r in results if r.supraglottic]
     return {
         "mae_mm": mae(every),
         "sd_mm": round(float(every.std()), 3) if every.size else None,
@@ -144,6 +157,14 @@ def summarise(results: list[FrameResult]) -> dict[str, object]:
             1 for r in results if r.zone_truth is Zone.III and r.zone_estimate in (Zone.I, Zone.II)
         ),
         "zone_confusion": confusion,
+        # above the glottis (the pharynx): the truth is Zone I, and no carina is in reach
+        "supraglottic_frames": len(above),
+        "supraglottic_zone_i": (
+            round(sum(1 for r in above if r.zone_estimate is Zone.I) / len(above), 4)
+            if above
+            else None
+        ),
+        "false_carina": sum(1 for r in above if r.carina_detected),
         "lumen_error_px": round(float(np.mean([r.lumen_error_px for r in results])), 2),
         "fps": round(len(results) / seconds, 1) if seconds > 0 else None,
         "frames": len(results),
@@ -157,7 +178,7 @@ def _sequence(airway: str, seed: int, cache: Path | None) -> list[Sample]:
     if cache is not None:
         cache.mkdir(parents=True, exist_ok=True)
         name = "".join(c if c.isalnum() else "_" for c in airway)
-        path = cache / f"{name}_{seed}.pkl"
+        path = cache / f"{name}_{seed}_{CACHE_VERSION}.pkl"
         if path.is_file():
             with path.open("rb") as f:
                 loaded: list[Sample] = pickle.load(f)
@@ -195,7 +216,8 @@ def evaluate(
         results.extend(airway_results)
         summary = summarise(airway_results)
         per_airway[airway] = {
-            k: summary[k] for k in ("mae_mm", "sd_mm", "zone_accuracy", "zone3_missed", "frames")
+            k: summary[k]
+            for k in ("mae_mm", "sd_mm", "zone_accuracy", "zone3_missed", "false_carina", "frames")
         }
     return {
         "backend": backend_name,
@@ -207,8 +229,9 @@ def evaluate(
 
 
 def main(
-    airways: list[str], backend: str, seeds: list[int], cache: Path | None, as_json: bool
+    airways: list[str], backend: str, seeds: list[int] | None, cache: Path | None, as_json: bool
 ) -> int:
+    seeds = list(HELD_OUT_SEEDS) if seeds is None else seeds
     try:
         report = evaluate(airways, backend, seeds, cache=cache)
     except (AirwaySpecError, BackendUnavailableError, ValueError) as exc:

@@ -74,7 +74,9 @@ class PerceptionNode:
         self._clock = runtime.clock
         bus = runtime.bus
         self._backend = backend_for(config)
-        self._core = PerceptionCore(config.params, metric=self._backend.metric)
+        self._core = PerceptionCore(
+            config.params, metric=self._backend.metric, backend=self._backend.name
+        )
         self._frames = bus.latest(Topics.CAMERA_FOB)
         self._frames_in = bus.counters(Topics.CAMERA_FOB.key_pattern(bus.rig), "in")
         self._linear = bus.latest(Topics.LINEAR_STATE)

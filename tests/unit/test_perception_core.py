@@ -84,8 +84,7 @@ def airway_picture(size: int = SIZE) -> np.ndarray:
     [
         (0.0, Zone.III),
         (9.9, Zone.III),
-        (11.4, Zone.III),  # inside the 1.5 mm safety margin above 1 cm
-        (11.6, Zone.II),
+        (10.1, Zone.II),  # no safety margin by default (docs/perception.md)
         (20.0, Zone.II),
         (49.9, Zone.II),
         (50.0, Zone.I),
@@ -94,6 +93,12 @@ def airway_picture(size: int = SIZE) -> np.ndarray:
 )
 def test_zone_thresholds(distance_mm: float, zone: Zone) -> None:
     assert ZoneClassifier(ZoneParams()).raw(distance_mm / 1000) is zone
+
+
+def test_a_configured_zone_iii_margin_enters_zone_iii_early() -> None:
+    zones = ZoneClassifier(ZoneParams(zone3_margin_m=0.0015))
+    assert zones.raw(0.0114) is Zone.III
+    assert zones.raw(0.0116) is Zone.II
 
 
 def test_thresholds_come_from_config() -> None:
@@ -121,8 +126,8 @@ def test_hysteresis_stops_flicker_at_the_zone_ii_boundary() -> None:
 def test_toward_the_carina_is_never_late_and_zone_iii_needs_the_carina_to_leave() -> None:
     zones = ZoneClassifier(ZoneParams(hysteresis_m=0.002))
     assert zones.update(0.03) is Zone.II
-    assert zones.update(0.0110) is Zone.III  # at once (inside the safety margin)
-    assert zones.update(0.0125) is Zone.III  # within the hysteresis
+    assert zones.update(0.0099) is Zone.III  # at once
+    assert zones.update(0.0115) is Zone.III  # within the hysteresis
     assert zones.update(0.03, carina_seen=False) is Zone.III  # a lone guess, e.g. in a bronchus
     assert zones.update(0.03, carina_seen=True) is Zone.II
 
@@ -131,7 +136,7 @@ def test_unknown_distance_is_unknown_and_keeps_the_state() -> None:
     zones = ZoneClassifier(ZoneParams())
     zones.update(0.005)
     assert zones.update(None) is Zone.UNKNOWN
-    assert zones.update(0.0125) is Zone.III  # still III: the hysteresis survived the gap
+    assert zones.update(0.0115) is Zone.III  # still III: the hysteresis survived the gap
 
 
 @pytest.mark.parametrize(
@@ -375,3 +380,67 @@ def test_a_wall_filling_the_view_is_unknown_not_advance() -> None:
     flat = DepthMap(np.full((SIZE, SIZE), 0.004, np.float32) + bump(64, 64) * 0.01, metric=False)
     result = core.assess(flat, (SIZE, SIZE), None)
     assert result.cue is not Cue.ADVANCE
+
+
+def test_short_of_any_carina_by_the_odometry_is_zone_i_without_advance() -> None:
+    """The pharynx: no carina, the far end near (the bend, a wall), 9 cm of insertion - no
+    adult carina is within 5 cm, so Zone I, but anatomy does not say the way is open: no
+    Advance. At 20 cm the same view is unknown (the carina may be near)."""
+    params = PerceptionParams()
+    flat = DepthMap(np.full((SIZE, SIZE), 0.004, np.float32) + bump(64, 64) * 0.01, metric=False)
+    high = PerceptionCore(params).assess(flat, (SIZE, SIZE), 0.09)
+    assert high.zone is Zone.I and high.carina_distance_m is None
+    assert high.confidence == pytest.approx(params.anatomy_confidence)
+    assert high.cue is Cue.NONE
+    low = PerceptionCore(params).assess(flat, (SIZE, SIZE), 0.20)
+    assert low.zone is Zone.UNKNOWN and low.cue is Cue.NONE
+    # the bound keeps the hysteresis' margin: just short of it is not enough
+    edge = params.carina.min_incisors_to_carina_m - params.zones.zone2_below_m - 0.001
+    assert PerceptionCore(params).assess(flat, (SIZE, SIZE), edge).zone is Zone.UNKNOWN
+
+
+def test_a_laryngopharyngeal_fork_is_zone_i_not_a_carina() -> None:
+    """The larynx and the oesophagus entrance side by side at 10 cm of insertion: not the
+    carina, and Zone I (what the evaluation's supraglottic frames are scored as)."""
+    fork = DepthMap(airway_depth(0.03, 0.009), metric=False)
+    result = PerceptionCore(PerceptionParams()).assess(fork, (SIZE, SIZE), 0.10)
+    assert not result.carina_detected and result.zone is Zone.I
+
+
+def far_end_map(far_m: float, radius_m: float = 0.009) -> DepthMap:
+    """A plain tube (no carina) whose far end reads ``far_m``: relative depth."""
+    return DepthMap(np.minimum(airway_depth(0.5, radius_m), far_m), metric=True)
+
+
+@pytest.mark.parametrize(
+    ("far_mm", "ratio", "zone"),
+    [
+        (70.0, 1.0, Zone.I),
+        (45.0, 1.0, Zone.II),  # the far end inside the window: Zone II, never III
+        (52.0, 1.0, Zone.I),
+        (52.0, 1.10, Zone.II),  # the calibrated ratio: the far end overshoots the carina
+        (12.0, 1.0, Zone.UNKNOWN),  # no lumen: a wall, a bend
+    ],
+)
+def test_the_far_end_stands_in_for_the_carina_until_it_is_resolved(
+    far_mm: float, ratio: float, zone: Zone
+) -> None:
+    params = PerceptionParams(far_end_ratio={"test": ratio})
+    core = PerceptionCore(params, metric=True, backend="test")
+    result = core.assess(far_end_map(far_mm / 1000), (SIZE, SIZE), 0.22)
+    assert not result.carina_detected and result.carina_distance_m is None
+    assert result.zone is zone
+    assert result.cue is not Cue.ADVANCE or result.confidence >= params.min_advance_confidence
+    if zone is Zone.II:
+        assert result.confidence == pytest.approx(params.far_end_confidence)
+        assert result.cue is Cue.MAINTAIN
+
+
+def test_far_end_zone_ii_keeps_the_hysteresis_and_unnamed_backends_get_ratio_one() -> None:
+    params = PerceptionParams(far_end_ratio={"test": 1.10})
+    core = PerceptionCore(params, metric=True, backend="other")
+    assert core.far_end_ratio == 1.0
+    core = PerceptionCore(params, metric=True, backend="test")
+    seen = [core.assess(far_end_map(f), (SIZE, SIZE), 0.22).zone for f in (0.06, 0.054, 0.056)]
+    # 54 mm / 1.1 < 5 cm: Zone II; 56 / 1.1 = 50.9 mm is within the 2 mm hysteresis: stays II
+    assert seen == [Zone.I, Zone.II, Zone.II]

@@ -79,3 +79,53 @@ def test_eval_command_rejects_bad_seeds(capsys: pytest.CaptureFixture[str]) -> N
     with pytest.raises(SystemExit):
         main(["perception", "eval", "--airway", "standard", "--seeds", "a,b"])
     assert "seeds" in capsys.readouterr().err
+
+
+def test_supraglottic_frames_are_scored_as_zone_i_without_a_carina() -> None:
+    from dataclasses import replace
+
+    above = [
+        replace(result(150.0, None, Zone.I, Zone.I), supraglottic=True),
+        replace(result(145.0, None, Zone.I, Zone.UNKNOWN), supraglottic=True),
+        replace(result(140.0, 30.0, Zone.I, Zone.II), supraglottic=True, carina_detected=True),
+    ]
+    s = summarise([*above, result(30.0, 31.0, Zone.II, Zone.II)])
+    assert s["supraglottic_frames"] == 3
+    assert s["supraglottic_zone_i"] == pytest.approx(1 / 3, abs=1e-4)
+    assert s["false_carina"] == 1
+    assert s["zone_accuracy"] == pytest.approx(0.5)
+    assert summarise([result(30.0, 31.0, Zone.II, Zone.II)])["supraglottic_zone_i"] is None
+
+
+def test_insertions_start_in_the_pharynx() -> None:
+    from types import SimpleNamespace
+    from typing import Any
+
+    from bris.services.perception.dataset import (
+        PHARYNX_HIGH_M,
+        PHARYNX_LOW_M,
+        insertion_stations,
+    )
+
+    geometry = SimpleNamespace(glottis_s_m=0.14, carina_s_m=0.26)
+    world: Any = SimpleNamespace(geometry=geometry)
+    stations = insertion_stations(world, 0.002, 0.14)
+    main = [st.s_m for st in stations if st.path == "main"]
+    above = [s for s in main if s < geometry.glottis_s_m - 0.006]
+    assert min(main) == pytest.approx(geometry.glottis_s_m - PHARYNX_HIGH_M)
+    assert max(above) == pytest.approx(geometry.glottis_s_m - PHARYNX_LOW_M)
+    assert len(above) >= 5
+    assert main == sorted(main)  # insertion order
+    assert stations[-1].path == "right_bronchus"
+    without = insertion_stations(world, 0.002, 0.14, pharynx=False)
+    assert min(st.s_m for st in without if st.path == "main") == pytest.approx(
+        geometry.glottis_s_m - 0.005
+    )
+
+
+def test_eval_default_seeds_are_the_held_out_ones() -> None:
+    from bris.services.perception.evaluate import HELD_OUT_SEEDS
+    from bris.services.perception.train import TRAIN_SEED_BASE, TRAIN_SEED_MAX
+
+    assert not set(HELD_OUT_SEEDS) & set(range(TRAIN_SEED_BASE, TRAIN_SEED_MAX + 1))
+    assert not set(HELD_OUT_SEEDS) & {0, 1, 2}  # looked at in development
