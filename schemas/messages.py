@@ -55,6 +55,13 @@ class Zone(StrEnum):
     UNKNOWN = "unknown"
 
 
+#: The zones' boundaries by tip-to-carina distance, m (the paper's): Zone III below 1 cm (or in
+#: a main bronchus), Zone II from there to 5 cm — the mid-tracheal placement window — and
+#: Zone I beyond. The simulator's truth and perception's defaults both start from these.
+ZONE_III_BELOW_M = 0.01
+ZONE_II_BELOW_M = 0.05
+
+
 class Cue(StrEnum):
     ADVANCE = "advance"
     MAINTAIN = "maintain"

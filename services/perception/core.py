@@ -44,7 +44,14 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from bris.schemas.messages import Cue, ImageEncoding, ImageFrame, Zone
+from bris.schemas.messages import (
+    ZONE_II_BELOW_M,
+    ZONE_III_BELOW_M,
+    Cue,
+    ImageEncoding,
+    ImageFrame,
+    Zone,
+)
 from bris.services.perception.backends import DepthMap, field_stop_mask
 
 #: Depth maps are analysed at this size (square): the ridge stays a few pixels wide at 5 cm.
@@ -69,8 +76,8 @@ class FrameCheck(_Params):
 class ZoneParams(_Params):
     """Zone thresholds (tip-to-carina distance) and the hysteresis that stops flicker."""
 
-    zone3_below_m: float = Field(default=0.010, gt=0.0, le=0.05)
-    zone2_below_m: float = Field(default=0.050, gt=0.0, le=0.2)
+    zone3_below_m: float = Field(default=ZONE_III_BELOW_M, gt=0.0, le=0.05)
+    zone2_below_m: float = Field(default=ZONE_II_BELOW_M, gt=0.0, le=0.2)
     #: Zone III may be entered this much early: a safety bias against calling a true Zone III
     #: frame Zone II. Off by default: on the development airways the tiny backend's
     #: distance near the carina reads 1-3 mm short (a bias toward Zone III already), no

@@ -34,7 +34,7 @@ from pydantic import (
     model_validator,
 )
 
-from bris.schemas.messages import Zone
+from bris.schemas.messages import ZONE_II_BELOW_M, ZONE_III_BELOW_M, Zone
 
 if TYPE_CHECKING:
     from bris.services.sim.mesh_airway import ImportedAirway
@@ -476,8 +476,8 @@ class AirwayLocation:
 class ZoneThresholds:
     """Zone boundaries by tip-to-carina distance (DESIGN.md; the paper's three zones)."""
 
-    zone3_below_m: float = 0.01  # Zone III: < 1 cm to the carina, or in a main bronchus
-    zone2_below_m: float = 0.05  # Zone II: the mid-tracheal placement window, 1–5 cm
+    zone3_below_m: float = ZONE_III_BELOW_M  # or in a main bronchus
+    zone2_below_m: float = ZONE_II_BELOW_M  # the mid-tracheal placement window
 
     def classify(self, location: AirwayLocation, trachea_start_carina_m: float) -> Zone:
         if location.path in ("right_bronchus", "left_bronchus"):

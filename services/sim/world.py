@@ -128,6 +128,9 @@ class _Axis:
 
 #: The FOB carriage counts as stalled at this fraction of the screw's force limit.
 STALL_FRACTION = 0.99
+#: The rig's geometry: with both axes at zero the ET tube's tip sits this far behind the
+#: FOB's tip, so it comes into the FOB camera's view once the ET axis is this far ahead.
+ET_HOME_GAP_M = 0.02
 #: The ET tube's track is the FOB tip's path sampled every this much of insertion.
 TRACK_STEP_M = 0.001
 
@@ -226,7 +229,7 @@ class SimWorld:
         #: Top speed of either lead screw, m/s.
         self.axis_max_speed_m_s = 0.05
         #: ET tip at axis 0: this far behind the FOB tip at its axis 0, along the FOB.
-        self.et_home_gap_m = 0.02
+        self.et_home_gap_m = ET_HOME_GAP_M
         self._renderer: _Renderer | None = None
         self._chain_paths: dict[str, _ChainPath] = {}
         self.reset()

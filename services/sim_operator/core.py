@@ -37,7 +37,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from bris.schemas.messages import Cue, Phase, Zone
+from bris.schemas.messages import ZONE_III_BELOW_M, Cue, Phase, Zone
 
 Axes = tuple[float, float, float]
 Hat = tuple[int, int]
@@ -66,7 +66,9 @@ class OperatorProfile(BaseModel):
     throttle: float = Field(default=0.8, ge=0.0, le=1.0)
     target_distance_m: float = Field(default=0.02, gt=0.0, description="FOB tip above carina")
     target_tolerance_m: float = Field(default=0.004, gt=0.0)
-    zone3_distance_m: float = Field(default=0.01, gt=0.0, description="withdraw inside this")
+    zone3_distance_m: float = Field(
+        default=ZONE_III_BELOW_M, gt=0.0, description="withdraw inside this"
+    )
     settle_s: float = Field(default=0.5, ge=0.0, description="on target this long → reached")
     fine_alignment_s: float = Field(default=2.0, ge=0.0)
     fine_alignment_stick: float = Field(default=0.15, ge=0.0, le=1.0)

@@ -31,6 +31,7 @@ from pydantic import Field
 from bris.schemas import messages as m
 from bris.schemas.topics import Topics
 from bris.services.sim.mjcf import TIP_CAMERA_FOVY_DEG
+from bris.services.sim.world import ET_HOME_GAP_M
 from bris.services.sim_operator.core import OperatorProfile, Percept, SimulatedOperator
 from bris.shared.service import LoopConfig, Runtime, ServiceDefinition
 
@@ -60,7 +61,9 @@ class SimOperatorConfig(LoopConfig):
     guidance: bool = Field(default=True, description="False: the ablation without guidance")
     assessment_stale_s: float = Field(default=0.5, gt=0.0, le=5.0)
     phase_stale_s: float = Field(default=1.0, gt=0.0, le=10.0)
-    et_visible_gap_m: float = Field(default=0.02, ge=0.0, le=0.1)
+    et_visible_gap_m: float = Field(
+        default=ET_HOME_GAP_M, ge=0.0, le=0.1, description="ET axis ahead of the FOB's: it shows"
+    )
     unguided_bias_sd_m: float = Field(default=0.006, ge=0.0, description="by-eye, per run")
     unguided_noise_sd_m: float = Field(default=0.004, ge=0.0, description="by-eye, per glance")
     own_noise_px: float = Field(default=8.0, ge=0.0, description="reading the lumen by eye")
