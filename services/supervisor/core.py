@@ -589,7 +589,13 @@ class SupervisorCore:
         if not self.on_stream(Stream.BACKBONE, msg.header, now):
             return
         linear = self.linear
-        if linear is not None and self.fresh(Stream.LINEAR_STATE, now):
+        # Only a real position: a driver without its board reports an unhomed axis at 0.
+        if (
+            linear is not None
+            and self.fresh(Stream.LINEAR_STATE, now)
+            and linear.connected
+            and linear.fob_insertion.homed
+        ):
             self.jam.update(linear.fob_insertion.position_m, msg.points_m[-1])
 
     def on_assessment(self, msg: m.AirwayAssessment, now: Now) -> None:

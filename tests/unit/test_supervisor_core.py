@@ -793,3 +793,32 @@ def test_insertion_that_the_tip_does_not_follow_is_a_jam_until_withdrawn() -> No
     assert rig.linear(FOB, -0.005, source="mpc").verdict is V.APPROVED  # withdrawing is fine
     sample(0.1 + 0.020 - 0.006, 0.009)  # withdrawn 6 mm: cleared
     assert rig.linear(FOB, 0.005, source="mpc").verdict is not V.REFUSED
+
+
+def test_a_disconnected_axis_reading_zero_is_no_jam() -> None:
+    rig = Rig()
+    rig.ready(P.NAVIGATION)
+    points = np.zeros((m.BACKBONE_POINTS, 3))
+
+    def sample(axis_m: float, connected: bool = True) -> None:
+        rig.advance(20)
+        rig.feed(backbone=False)
+        state = axis_state(axis_m, 0.005)
+        if not connected:  # what the driver reports without its board
+            state = state.model_copy(update={"position_m": 0.0, "homed": False})
+        rig.core.on_linear_state(
+            m.LinearAxesState(
+                header=rig.header("linear-driver", "ls"),
+                fob_insertion=state,
+                et_advance=axis_state(0.05),
+                connected=connected,
+            ),
+            rig.now,
+        )
+        rig.core.on_backbone(m.Backbone(header=rig.header("sim", "bb"), points_m=points), rig.now)
+
+    sample(0.013)
+    sample(0.0, connected=False)  # the tip has not moved: a real 13 mm would be a jam
+    sample(0.013)
+    sample(0.0131)
+    assert not rig.core.jam.jammed
