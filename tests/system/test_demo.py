@@ -11,9 +11,8 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-from collections import defaultdict
 from pathlib import Path
-from typing import Any, TypeVar, cast
+from typing import TypeVar, cast
 
 import numpy as np
 import pytest
@@ -21,9 +20,9 @@ import pytest
 from bris.schemas import messages as m
 from bris.schemas.base import Message
 from bris.schemas.topics import Topic, Topics
-from bris.services.recorder.tools import RecordingReader, verify_report
-from bris.shared import codec
+from bris.services.recorder.tools import verify_report
 from bris.shared.demo import RECORDER, publishers_of
+from tests.recorded import recorded
 
 M = TypeVar("M", bound=Message)
 RIG = "rig1"
@@ -51,17 +50,6 @@ WATCHED = (
 )
 
 
-def recorded(path: Path, *topics: Any) -> dict[str, list[Message]]:
-    wanted = {t.key(RIG): t for t in topics}
-    out: dict[str, list[Message]] = defaultdict(list)
-    with path.open("rb") as stream:
-        for entry in RecordingReader(stream).entries():
-            topic = wanted.get(entry.channel.topic)
-            if topic is not None:
-                out[topic.path].append(codec.decode(topic.model, entry.message.data))
-    return out
-
-
 @pytest.mark.system
 def test_demo_runs_one_full_procedure_recorded_and_verified(tmp_path: Path) -> None:
     result = subprocess.run(
@@ -85,10 +73,7 @@ def test_demo_runs_one_full_procedure_recorded_and_verified(tmp_path: Path) -> N
     files = [Path(p) for p in summary["mcap_files"]]
     assert files and all(verify_report(f).ok for f in files)
 
-    seen: dict[str, list[Message]] = defaultdict(list)
-    for f in files:
-        for path, messages in recorded(f, *WATCHED).items():
-            seen[path] += messages
+    seen = recorded(files, WATCHED, RIG)
 
     def of(topic: Topic[M]) -> list[M]:
         return cast(list[M], seen[topic.path])

@@ -17,23 +17,21 @@ import json
 import subprocess
 import threading
 import time
-from collections import Counter, defaultdict
+from collections import Counter
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
 
 from bris.schemas import messages as m
-from bris.schemas.base import Message
 from bris.schemas.topics import Topics
-from bris.services.recorder.tools import RecordingReader, verify_report
+from bris.services.recorder.tools import verify_report
 from bris.services.supervisor import standin
-from bris.shared import codec
 from bris.shared.bus import Bus, ZenohSettings, ZenohTransport
 from bris.shared.demo import home_axes
 from bris.shared.launch import Launcher
 from tests.bus_wait import wait_until
+from tests.recorded import recorded
 
 RIG = "rig1"
 P = m.Phase
@@ -85,18 +83,6 @@ WATCHED = (
     Topics.PHASE,
     Topics.DECISION,
 )
-
-
-def recorded(files: list[Path]) -> dict[str, list[Any]]:
-    wanted = {t.key(RIG): t for t in WATCHED}
-    out: dict[str, list[Message]] = defaultdict(list)
-    for path in files:
-        with path.open("rb") as stream:
-            for entry in RecordingReader(stream).entries():
-                topic = wanted.get(entry.channel.topic)
-                if topic is not None:
-                    out[topic.path].append(codec.decode(topic.model, entry.message.data))
-    return out
 
 
 @pytest.mark.system
@@ -175,7 +161,7 @@ def test_a_joystick_script_moves_the_arm_steers_the_tip_and_advances_both_axes(
 
     files = sorted(record_dir.glob("*.mcap"))
     assert files
-    seen = recorded(files)
+    seen = recorded(files, WATCHED, RIG)
     recorded_phases = [p.phase for p in seen[Topics.PHASE.path]]
     assert all(target in recorded_phases for _, target in PHASES_AT)
     # the arm moved: the approach waypoint, and the stick's velocity in fine alignment
