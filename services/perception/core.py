@@ -29,7 +29,11 @@ No bus, no clock, no threads. The steps, each a function or a small class tested
    hysteresis: a move toward the carina (I → II → III) happens at the threshold (never
    late), a move back needs ``hysteresis_m`` beyond it, and Zone III is left only when the
    carina is seen (or dead-reckoned) beyond it again - so the zone does not flicker and
-   a bronchus, where the carina is behind the tip, stays Zone III.
+   a bronchus, where the carina is behind the tip, stays Zone III - or when it rested on no
+   confirmed fix, or the odometry has withdrawn the tip past the threshold since. In the
+   closed loop a wall against an off-axis tip looks like a near carina in one frame: only a
+   fit the odometry confirms (the carina comes nearer as the axis advances) is dead-reckoned
+   on, and a near carina without one is Zone II, never III (docs/perception.md).
 7. :func:`cue_for` - the cue table (Zone I Advance, II Maintain Position, III Withdraw,
    unknown none); confidence below ``min_advance_confidence`` never yields Advance.
 """
@@ -125,6 +129,26 @@ class ScaleParams(_Params):
     measurement_sd_m: float = Field(default=0.0015, gt=0.0, le=0.1)
     #: ... plus this fraction of the distance (a relative depth's error grows with it).
     relative_sd: float = Field(default=0.08, ge=0.0, le=1.0)
+    #: A carina whose position (``s + kappa * u``) is this far from a confirmed fit's is an
+    #: outlier (the wall against the tip, a fold): not added; against an unconfirmed fit the
+    #: old samples are dropped instead (a lone frame must not anchor the fit).
+    outlier_m: float = Field(default=0.010, gt=0.0, le=0.2)
+    #: The fit is confirmed (dead reckoning allowed) only with this many samples ...
+    lock_min_samples: int = Field(default=4, ge=1, le=1000)
+    #: ... over ``min_travel_m`` within ``lock_window_m`` of the tip (older ones: stale) ...
+    lock_window_m: float = Field(default=0.03, gt=0.0, le=1.0)
+    #: ... whose carina positions scatter (weighted RMS) less than this about the fit. A fixed
+    #: carina moves in the frame as the axis moves; a wall pressed against the tip does not,
+    #: so its "carina positions" follow the odometry and scatter beyond this: no carina (its
+    #: detections are rejected, the samples kept so it stays rejected while it stays put).
+    max_residual_m: float = Field(default=0.004, gt=0.0, le=0.1)
+    #: ... and whose distance (at the prior kappa) shrinks at least this much per metre the
+    #: axis advances (a fixed carina: 1 / (kappa / prior), about 0.7-1.8; a wall: about 0).
+    min_approach_ratio: float = Field(default=0.5, gt=0.0, le=1.0)
+    #: A carina seen nearer than this without a confirmed fit (first seen that near: the
+    #: wall against an off-axis tip looks the same in one frame) gives no distance and at
+    #: most Zone II; an on-axis approach confirms the fit well before (at 30-40 mm).
+    unconfirmed_below_m: float = Field(default=0.020, ge=0.0, le=0.2)
 
     @model_validator(mode="after")
     def _ring(self) -> ScaleParams:
@@ -418,26 +442,82 @@ class CarinaTracker:
     prior_sd: float
     samples: list[tuple[float, float, float]] = field(default_factory=list)  # (s, u, weight)
 
-    def add(self, s_m: float, u: float, weight: float) -> None:
+    def add(self, s_m: float, u: float, weight: float) -> bool:
+        """Add one frame's carina. False: not the carina - an outlier against a confirmed fit
+        (not added), or the recent samples do not behave as a fixed carina (see
+        :meth:`inconsistent`); the caller treats the frame as not showing it."""
         if weight <= 0.0 or not (math.isfinite(s_m) and math.isfinite(u)):
-            return
+            return True
         distance = self.prior_kappa * u
         if distance > self.params.fit_below_m:
-            return
+            return True
+        fit = self.fit(s_m)
+        if fit is not None and abs(s_m + fit[0] * u - fit[1]) > self.params.outlier_m:
+            if self.confirmed(s_m):
+                return False
+            self.reset()  # an unconfirmed anchor gives way to the new evidence
         # a relative depth's error grows with the distance: far frames count less
         sd, rel = self.params.measurement_sd_m, self.params.relative_sd
         self.samples.append((s_m, u, weight * sd**2 / (sd**2 + (rel * distance) ** 2)))
         if len(self.samples) > self.params.max_samples:
             del self.samples[0]
+        # kept, so a wall held against the tip stays rejected while it stays put
+        return not self.inconsistent(s_m)
 
     def reset(self) -> None:
         self.samples.clear()
 
-    def travel_m(self) -> float:
-        if not self.samples:
+    def _recent(self, s_now_m: float) -> list[tuple[float, float, float]]:
+        return [x for x in self.samples if abs(x[0] - s_now_m) <= self.params.lock_window_m]
+
+    def travel_m(self, s_now_m: float | None = None) -> float:
+        """Span of the samples' insertion (of the recent ones, given ``s_now_m``)."""
+        chosen = self.samples if s_now_m is None else self._recent(s_now_m)
+        if not chosen:
             return 0.0
-        s = [x[0] for x in self.samples]
+        s = [x[0] for x in chosen]
         return max(s) - min(s)
+
+    def residual_m(self, s_now_m: float) -> float:
+        """Weighted RMS of the recent samples' carina positions about the fit (0 with none)."""
+        fit = self.fit(s_now_m)
+        recent = self._recent(s_now_m)
+        if fit is None or not recent:
+            return 0.0
+        arr = np.array(recent)
+        r = arr[:, 0] + fit[0] * arr[:, 1] - fit[1]
+        return float(np.sqrt(np.sum(arr[:, 2] * r * r) / max(1e-12, float(np.sum(arr[:, 2])))))
+
+    def approach_ratio(self, s_now_m: float) -> float:
+        """How much the recent samples' distance (at the prior kappa) shrinks per metre of
+        advance: the weighted least-squares slope, negated (0 with too few samples)."""
+        recent = self._recent(s_now_m)
+        if len(recent) < 2:
+            return 0.0
+        arr = np.array(recent)
+        s, d, w = arr[:, 0], self.prior_kappa * arr[:, 1], arr[:, 2]
+        sw = max(1e-12, float(np.sum(w)))
+        ds = s - float(np.sum(w * s)) / sw
+        var = float(np.sum(w * ds * ds))
+        if var <= 0.0:
+            return 0.0
+        return -float(np.sum(w * ds * d)) / var
+
+    def inconsistent(self, s_now_m: float) -> bool:
+        """The recent samples span the travel but do not behave as a fixed carina: they
+        scatter, or do not come nearer as the axis advances (a wall against the tip)."""
+        return self.travel_m(s_now_m) >= self.params.min_travel_m and (
+            self.residual_m(s_now_m) > self.params.max_residual_m
+            or self.approach_ratio(s_now_m) < self.params.min_approach_ratio
+        )
+
+    def confirmed(self, s_now_m: float) -> bool:
+        """Enough recent, consistent samples over enough travel to dead-reckon on."""
+        return (
+            len(self._recent(s_now_m)) >= self.params.lock_min_samples
+            and self.travel_m(s_now_m) >= self.params.min_travel_m
+            and not self.inconsistent(s_now_m)
+        )
 
     def fit(self, s_now_m: float) -> tuple[float, float] | None:
         """(kappa, S), or None with no samples. Samples far back along the insertion count
@@ -447,7 +527,7 @@ class CarinaTracker:
         arr = np.array(self.samples)
         s, u, w = arr[:, 0], arr[:, 1], arr[:, 2]
         w = w * np.exp(-np.abs(s_now_m - s) / self.params.memory_m)
-        if self.travel_m() < self.params.min_travel_m:
+        if self.travel_m(s_now_m) < self.params.min_travel_m:
             kappa = self.prior_kappa
             target = float(np.sum(w * (s + kappa * u)) / max(1e-12, np.sum(w)))
             return kappa, target
@@ -490,10 +570,13 @@ class ZoneClassifier:
             return Zone.II
         return Zone.I
 
-    def update(self, distance_m: float | None, carina_seen: bool = True) -> Zone:
+    def update(
+        self, distance_m: float | None, carina_seen: bool = True, release_iii: bool = False
+    ) -> Zone:
         """The zone for this frame. ``distance_m`` None: unknown (the state is kept, so a
         bad frame does not reset the hysteresis). ``carina_seen``: whether the distance comes
-        from the carina in view or dead reckoning (not a lone guess)."""
+        from the carina in view or dead reckoning (not a lone guess). ``release_iii``: Zone
+        III may be left on a guess too (the caller knows it rested on no confirmed fix)."""
         if distance_m is None:
             return Zone.UNKNOWN
         new = self.raw(distance_m)
@@ -503,7 +586,7 @@ class ZoneClassifier:
             return self.zone
         h = self.params.hysteresis_m
         if old is Zone.III:
-            if carina_seen and distance_m >= self._b3 + h:
+            if (carina_seen or release_iii) and distance_m >= self._b3 + h:
                 self.zone = (
                     self.raw(distance_m) if distance_m >= self.params.zone2_below_m + h else Zone.II
                 )
@@ -556,6 +639,8 @@ class PerceptionCore:
         )
         self.zones = ZoneClassifier(params.zones)
         self._last_s: float | None = None
+        #: Where Zone III was entered: (insertion, distance), and whether on a confirmed fix.
+        self._zone3_entry: tuple[float | None, float, bool] | None = None
 
     def _anatomical_lower_bound(self, insertion_m: float | None) -> float | None:
         """The least tip-to-carina distance anatomy allows at this insertion, when that is
@@ -565,6 +650,22 @@ class PerceptionCore:
         z = self.params.zones
         least = self.params.carina.min_incisors_to_carina_m - insertion_m
         return least if least >= z.zone2_below_m + z.hysteresis_m else None
+
+    def _release_zone3(self, seen: bool, insertion_m: float | None) -> bool:
+        """Zone III may be left without the carina in view when it rested on no confirmed
+        fix (a lone detection, since gone) or the odometry has withdrawn the tip past the
+        Zone III threshold (with the hysteresis) from where it was entered."""
+        if seen or self._zone3_entry is None:
+            return False
+        entry_s, entry_d, confirmed = self._zone3_entry
+        if not confirmed:
+            return True
+        if entry_s is None or insertion_m is None:
+            return False
+        z = self.params.zones
+        return (
+            entry_d + (entry_s - insertion_m) >= z.zone3_below_m + z.zone3_margin_m + z.hysteresis_m
+        )
 
     def bad_frame(self, problem: str) -> Assessment:
         return Assessment(None, Zone.UNKNOWN, Cue.NONE, None, None, 0.0, False, problem)
@@ -606,10 +707,16 @@ class PerceptionCore:
             and insertion_m + frame_distance < p.carina.min_incisors_to_carina_m
         ):
             carina = replace(carina, detected=False, confidence=0.0)  # not the carina: too near
-        if carina.detected and insertion_m is not None:
-            self.tracker.add(insertion_m, u, carina.confidence)
+        if (
+            carina.detected
+            and insertion_m is not None
+            and not self.tracker.add(insertion_m, u, carina.confidence)
+        ):
+            # against a confirmed fit, or one of a set that does not move with the
+            # odometry (the wall against the tip): not the carina
+            carina = replace(carina, detected=False, confidence=0.0)
         fit = self.tracker.fit(insertion_m) if insertion_m is not None else None
-        locked = fit is not None and self.tracker.travel_m() >= p.scale.min_travel_m
+        locked = fit is not None and insertion_m is not None and self.tracker.confirmed(insertion_m)
         if fit is not None:
             kappa = fit[0]
             frame_distance = kappa * u
@@ -617,10 +724,18 @@ class PerceptionCore:
             distance = fit[1] - insertion_m
             confidence = max(carina.confidence, 0.75)
             seen = True
-        elif carina.detected:
+        elif carina.detected and (
+            insertion_m is None or frame_distance >= p.scale.unconfirmed_below_m
+        ):  # without odometry nothing can be confirmed: the frame's own distance
             distance = frame_distance
             confidence = carina.confidence
             seen = True
+        elif carina.detected:
+            # near and unconfirmed: inside the window, Zone II (Maintain), no distance
+            z = p.zones
+            distance = max(frame_distance, z.zone3_below_m + z.zone3_margin_m + z.hysteresis_m)
+            confidence = p.far_end_confidence
+            seen = False
         else:
             # No carina in view and no fix yet: the lumen's far end says only "beyond the
             # placement window" (Zone I) when it is deep enough; no distance is reported,
@@ -640,7 +755,14 @@ class PerceptionCore:
             else:
                 distance, confidence = None, 0.0
             seen = False
-        zone = self.zones.update(distance, carina_seen=seen)
+        before = self.zones.zone
+        zone = self.zones.update(
+            distance, carina_seen=seen, release_iii=self._release_zone3(seen, insertion_m)
+        )
+        if zone is Zone.III and before is not Zone.III and distance is not None:
+            self._zone3_entry = (insertion_m, distance, locked)
+        elif zone is not Zone.III and zone is not Zone.UNKNOWN:
+            self._zone3_entry = None
         if zone is Zone.UNKNOWN:
             confidence = 0.0
         if not seen:
