@@ -36,6 +36,7 @@ def _train(a: argparse.Namespace) -> int:
         time_budget_s=a.time_budget_s,
         rollout_steps=a.rollout_steps,
         weight_decay=a.weight_decay,
+        warm_start=a.warm_start or None,
     )
 
 
@@ -106,6 +107,11 @@ def add_commands(
     )
     train.add_argument(
         "--weight-decay", type=float, default=None, help="AdamW weight decay (default 0: Adam)"
+    )
+    train.add_argument(
+        "--warm-start",
+        action="store_true",
+        help="train tip-only first; the learned model starts from it (z's weights zero)",
     )
     train.add_argument(
         "--time-budget-s",

@@ -22,11 +22,12 @@ import time
 from collections.abc import Callable, Sequence
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
+from torch import nn
 
 from bris.services.dynamics.artifact import (
     encoder_arrays,
@@ -45,7 +46,7 @@ from bris.services.dynamics.dataset import (
     windows,
 )
 from bris.services.dynamics.evaluate import evaluate_models, horizon_samples
-from bris.services.dynamics.export import HISTORY_FRAMES, LATENT_DIM, Activation
+from bris.services.dynamics.export import HISTORY_FRAMES, LATENT_DIM, STATE_DIM, Activation
 from bris.services.dynamics.model import ResidualNet, TcnEncoderNet
 
 #: Floors on the normalisation spreads (m, m/s, N·m): a coordinate that never moves in the
@@ -80,6 +81,11 @@ class TrainConfig(BaseModel):
     threads: int = Field(default=1, ge=1, description="torch CPU threads (a shared machine)")
     sensed: bool = Field(default=False, description="train on the shape-sensor model's noise")
     tip_only: bool = Field(default=True, description="also train the tip-only baseline")
+    #: Staged training: the tip-only network first; the learned model starts from its
+    #: weights with the z inputs' weights zero (so it starts as tip-only, whatever z says)
+    #: and trains on, encoder and all; the epoch with the lowest validation loss is kept.
+    #: The time budget then splits 45 % tip-only, the rest learned. Needs ``tip_only``.
+    warm_start: bool = Field(default=False, description="learned starts from tip-only")
 
 
 def _progress(text: str) -> None:
@@ -181,11 +187,17 @@ def train_network(
     progress: Callable[[str], None],
     label: str,
     deadline: float | None = None,
+    init: ResidualNet | None = None,
 ) -> tuple[ResidualNet, TcnEncoderNet | None, list[dict[str, float]]]:
     """Train one network; stop early after the epoch that passes ``deadline``
-    (``time.perf_counter()`` seconds)."""
+    (``time.perf_counter()`` seconds). ``init``: start from its weights, z's inputs zeroed."""
     torch.manual_seed(config.seed)
     net = ResidualNet(norms, config.hidden, config.activation)
+    if init is not None:
+        net.load_state_dict(init.state_dict())
+        with torch.no_grad():
+            first = cast(nn.Linear, net.layers[0])
+            first.weight[:, STATE_DIM : STATE_DIM + LATENT_DIM] = 0.0
     encoder = (
         TcnEncoderNet(
             norms["bb_mean"],
@@ -295,20 +307,13 @@ def train(
     )
     norms = normalisation(train_w, config.relative_to_tip)
     budget = config.time_budget_s
-    net, encoder, learned_history = train_network(
-        config,
-        norms,
-        train_w,
-        val_w,
-        with_encoder=True,
-        progress=progress,
-        label="learned",
-        deadline=None if budget is None else began + 0.8 * budget,
-    )
-    assert encoder is not None
-    arrays = {**mlp_arrays("learned", net.export(DT_S)), **encoder_arrays(encoder.export())}
-    tip_history: list[dict[str, float]] = []
-    if config.tip_only:
+    if config.warm_start and not config.tip_only:
+        raise ValueError("warm_start needs the tip-only network (tip_only)")
+
+    def deadline(share: float) -> float | None:
+        return None if budget is None else began + share * budget
+
+    def train_tip_only(share: float) -> tuple[ResidualNet, list[dict[str, float]]]:
         tip_net, _, tip_history = train_network(
             config,
             norms,
@@ -317,8 +322,30 @@ def train(
             with_encoder=False,
             progress=progress,
             label="tip_only",
-            deadline=None if budget is None else began + budget,
+            deadline=deadline(share),
         )
+        return tip_net, tip_history
+
+    tip_net: ResidualNet | None = None
+    tip_history: list[dict[str, float]] = []
+    if config.warm_start:
+        tip_net, tip_history = train_tip_only(0.45)
+    net, encoder, learned_history = train_network(
+        config,
+        norms,
+        train_w,
+        val_w,
+        with_encoder=True,
+        progress=progress,
+        label="learned",
+        deadline=deadline(1.0 if config.warm_start else 0.8),
+        init=tip_net,
+    )
+    assert encoder is not None
+    arrays = {**mlp_arrays("learned", net.export(DT_S)), **encoder_arrays(encoder.export())}
+    if config.tip_only and tip_net is None:
+        tip_net, tip_history = train_tip_only(1.0)
+    if tip_net is not None:
         arrays |= mlp_arrays("tip_only", tip_net.export(DT_S))
     progress("fitting the linear and constant-curvature baselines")
     arrays |= _fit_baselines(train_sessions, config.sensed)

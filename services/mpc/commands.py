@@ -38,8 +38,10 @@ def _track(args: argparse.Namespace) -> int:
         trajectories=args.trajectory,
         scenes=args.scene,
         duration_s=args.duration,
-        seed=args.seed,
+        seeds=args.seed,
         out=args.out,
+        baseline_rates=args.baseline_rate,
+        mpc_config=args.mpc_config,
     )
 
 
@@ -100,7 +102,19 @@ def add_commands(
         choices=("free", "trachea"),
         help="repeatable (default: both)",
     )
-    track.add_argument("--duration", type=float, default=6.0, help="seconds per run")
-    track.add_argument("--seed", type=int, default=0)
+    track.add_argument("--duration", type=float, default=4.0, help="seconds per run (4: one turn)")
+    track.add_argument("--seed", type=int, action="append", help="repeatable (default: 0, 1, 2)")
+    track.add_argument(
+        "--baseline-rate",
+        type=float,
+        action="append",
+        help="baseline tendon rate N·m/s, repeatable (default: 0.1, 0.2, 0.4, 0.8); "
+        "the best is reported",
+    )
+    track.add_argument(
+        "--mpc-config",
+        default=None,
+        help='MpcConfig overrides as JSON, e.g. \'{"weights": {"position_m": 0.0005}}\'',
+    )
     track.add_argument("--out", default=None, help="also write the JSON here")
     track.set_defaults(handler=_track)

@@ -33,6 +33,9 @@ class MpcWeights(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
+    #: `bris mpc track` tracks better in the trachea with 0.5 mm, σ_du 0.03 N·m and ρ 400,
+    #: but one RTI step then lands far from the converged optimum (`bris bench mpc` cost
+    #: gap ≈ 1 against ≤ 0.05): docs/control.md. The defaults keep the benchmark's goals.
     position_m: float = Field(default=0.001, gt=0.0, le=0.1)
     velocity_m_s: float = Field(default=0.005, gt=0.0, le=1.0)
     terminal_weight: float = Field(default=3.0, ge=1.0, le=100.0)

@@ -144,3 +144,44 @@ def test_collect_and_train_reject_bad_arguments(
     assert bris_main(["dynamics", "collect", "--out", str(tmp_path), "--transitions", "3"]) == 2
     assert bris_main(["dynamics", "train", "--data", str(tmp_path), "--out", "x.npz"]) == 2
     assert "manifest.json" in capsys.readouterr().err
+
+
+def test_a_warm_started_learned_model_starts_as_the_tip_only_network(data_dir: Path) -> None:
+    """Staged training: the learned network copies tip-only's weights with z's inputs zeroed,
+    so before it learns anything its prediction is tip-only's, whatever z is."""
+    import torch
+
+    from bris.services.dynamics.dataset import split_by_session, windows
+    from bris.services.dynamics.train import normalisation, train_network
+
+    dataset = load_dataset(data_dir)
+    train_ids, val_ids = split_by_session([s.session_id for s in dataset.sessions], 0.34, seed=0)
+    train_w = windows(dataset.select(train_ids))
+    val_w = windows(dataset.select(val_ids))
+    norms = normalisation(train_w)
+    config = TrainConfig(epochs=1)
+    tip_net, _, _ = train_network(
+        config, norms, train_w, val_w, with_encoder=False, progress=_quiet, label="t"
+    )
+    frozen = TrainConfig(epochs=1, learning_rate=1e-12)  # one step that changes nothing
+    net, encoder, _ = train_network(
+        frozen, norms, train_w, val_w, with_encoder=True, progress=_quiet, label="l", init=tip_net
+    )
+    assert encoder is not None
+    x = torch.as_tensor(train_w.states[train_w.index[:32]], dtype=torch.float32)
+    u = torch.as_tensor(train_w.u[train_w.index[:32]], dtype=torch.float32)
+    z = torch.randn(32, LATENT_DIM)
+    # without the warm start the same z moves the prediction
+    cold, _, _ = train_network(
+        frozen, norms, train_w, val_w, with_encoder=True, progress=_quiet, label="c"
+    )
+    with torch.no_grad():
+        expected = tip_net(x, torch.zeros_like(z), u)
+        torch.testing.assert_close(net(x, z, u), expected, atol=1e-6, rtol=0.0)
+        assert float((cold(x, z, u) - cold(x, torch.zeros_like(z), u)).abs().max()) > 1e-4
+
+
+def test_warm_start_needs_the_tip_only_network(data_dir: Path, tmp_path: Path) -> None:
+    config = TrainConfig(epochs=1, warm_start=True, tip_only=False, validation_fraction=0.34)
+    with pytest.raises(ValueError, match="warm_start"):
+        train(data_dir, tmp_path / "a.npz", config, progress=_quiet)
