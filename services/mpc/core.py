@@ -25,6 +25,7 @@ The supervisor approves or refuses every command; these are requests only.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections import deque
 from dataclasses import dataclass, field
@@ -37,7 +38,14 @@ from bris.schemas.messages import MpcStatus
 from bris.services.dynamics.export import HISTORY_FRAMES, Encoder, ResidualMlp
 from bris.services.mpc.model import NumpyModel
 from bris.services.mpc.problem import Lumen, LumenStages, MpcConfig, Reference, lumen_stages
-from bris.services.mpc.reference import CAMERA_FRAME, RIG_FRAME, ReferenceTracker, camera_rotation
+from bris.services.mpc.reference import (
+    CAMERA_FRAME,
+    RIG_FRAME,
+    ProximalUp,
+    ReferenceTracker,
+    camera_rotation,
+    proximal_tangent,
+)
 from bris.services.mpc.rti import RtiResult, RtiSolver
 
 
@@ -122,6 +130,9 @@ class MpcCore:
     def __post_init__(self) -> None:
         mpc = self.config.mpc
         self._tracker = ReferenceTracker(mpc.horizon, mpc.dt_s, self.config.leash_m)
+        #: the camera's image-up at the sensed segment's proximal end, followed sample by
+        #: sample (see :mod:`.reference`)
+        self.proximal_up = ProximalUp(np.array(self.config.camera_base_up, dtype=float))
         if self.model is not None:
             self._numpy_model = NumpyModel(self.model.mlp)
             self._solver = RtiSolver(self._numpy_model, mpc)
@@ -131,6 +142,8 @@ class MpcCore:
         points = np.asarray(points_m, dtype=float)
         self._history.append(points)
         self._backbone = _Stamped(points, recv_ns)
+        with contextlib.suppress(ValueError):  # a backbone of coincident points: no tangent
+            self.proximal_up.update(proximal_tangent(points))
 
     def on_tip(self, position_m: np.ndarray, velocity_m_s: np.ndarray, recv_ns: int) -> None:
         self._tip = _Stamped(np.concatenate([position_m, velocity_m_s]).astype(float), recv_ns)
@@ -197,7 +210,10 @@ class MpcCore:
         assert reference.velocity_m_s is not None
         v = np.asarray(reference.velocity_m_s, dtype=float)
         if reference.frame_id == CAMERA_FRAME:
-            v = camera_rotation(backbone_m, np.array(self.config.camera_base_up)) @ v
+            up = self.proximal_up.up
+            if up is None:  # a backbone given directly (experiments), never through on_backbone
+                up = self.proximal_up.update(proximal_tangent(backbone_m))
+            v = camera_rotation(backbone_m, up) @ v
         return self._tracker.velocity(v, x0[:3])
 
     def lumen_for(self, x0: np.ndarray) -> LumenStages | None:

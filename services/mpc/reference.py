@@ -8,7 +8,13 @@ orientation, estimated from the shape sensor's backbone:
 - the roll cannot be read off points, but a FOB does not twist about its axis: a frame is
   carried from the proximal end of the sensed segment, where the scope's orientation in the
   rig is fixed by its mount (``base_up``, the image-up direction there), to the tip by
-  parallel transport (the rotation-minimising frame of the backbone curve).
+  parallel transport (the rotation-minimising frame of the backbone curve);
+- once the FOB is in, the sensed segment's proximal end lies inside the airway and its
+  tangent turns with the anatomy — in the trachea it points along ``base_up`` itself, where
+  projecting ``base_up`` degenerates and then flips the image 180° (found in the last 4–5 cm
+  before the carina of both built-in airways). :class:`ProximalUp` therefore projects
+  ``base_up`` once, at the start, and from then on carries the proximal up over time by the
+  minimal rotation between successive proximal tangents.
 
 A velocity reference is integrated into a position anchor (``p* += v dt`` each period), so
 a centred hat (v = 0) holds the tip where the operator left it, against disturbances; the
@@ -36,6 +42,61 @@ def _unit(v: np.ndarray) -> np.ndarray:
         raise ValueError("cannot normalise a zero vector")
     out: np.ndarray = v / norm
     return out
+
+
+def _rotate_minimal(v: np.ndarray, from_t: np.ndarray, to_t: np.ndarray) -> np.ndarray:
+    """``v`` turned by the smallest rotation taking unit ``from_t`` onto unit ``to_t``."""
+    axis = np.cross(from_t, to_t)
+    sin = float(np.linalg.norm(axis))
+    if sin < 1e-12:
+        return v
+    k = axis / sin
+    cos = float(from_t @ to_t)
+    out: np.ndarray = v * cos + np.cross(k, v) * sin + k * float(k @ v) * (1.0 - cos)
+    return out
+
+
+def proximal_tangent(backbone_m: np.ndarray) -> np.ndarray:
+    """The unit tangent at the backbone's proximal end."""
+    pts = np.asarray(backbone_m, dtype=float)
+    for k in range(1, len(pts)):
+        d = pts[k] - pts[0]
+        if float(np.linalg.norm(d)) > 1e-9:
+            return _unit(d)
+    raise ValueError("backbone has no length")
+
+
+@dataclass
+class ProximalUp:
+    """Image-up at the proximal end of the sensed segment, followed over time (see the
+    module notes): ``base_up`` projected at the first update, then carried along."""
+
+    base_up: np.ndarray
+    _tangent: np.ndarray | None = None
+    _up: np.ndarray | None = None
+
+    def reset(self) -> None:
+        self._tangent = self._up = None
+
+    @property
+    def up(self) -> np.ndarray | None:
+        """The current estimate (None before the first update)."""
+        return self._up
+
+    def update(self, tangent: np.ndarray) -> np.ndarray:
+        t = _unit(np.asarray(tangent, dtype=float))
+        if self._up is None or self._tangent is None:
+            up = np.asarray(self.base_up, dtype=float)
+        else:
+            up = _rotate_minimal(self._up, self._tangent, t)
+        up = up - float(up @ t) * t
+        if float(np.linalg.norm(up)) < 1e-6:  # the scope along base_up from the start
+            axis = np.zeros(3)
+            axis[int(np.argmin(np.abs(t)))] = 1.0
+            up = np.cross(t, axis)
+        up = _unit(up)
+        self._tangent, self._up = t, up
+        return up
 
 
 def camera_rotation(

@@ -64,7 +64,6 @@ from bris.schemas.messages import MpcStatus
 from bris.services.mpc.core import ControllerConfig, LoadedModel, MpcCore
 from bris.services.mpc.loading import load_model
 from bris.services.mpc.problem import Lumen, Reference
-from bris.services.mpc.reference import camera_rotation
 from bris.services.mpc.threads import single_thread_blas
 from bris.services.sim.airway import builtin_spec
 from bris.services.sim.world import CentrelineAutopilot, SimWorld
@@ -74,7 +73,6 @@ DT_S = 0.02
 PHYSICS_PER_PERIOD = 10
 TRAJECTORIES = ("step", "circle", "figure8")
 SCENES = ("free", "trachea")
-BASE_UP = np.array([0.0, 0.0, -1.0])
 #: Free scene: the right tendon's torque (N·m) that bends the tip to its operating point.
 FREE_BEND_NM = 0.12
 
@@ -151,9 +149,10 @@ class Plane:
     def at_start(
         world: SimWorld, lumen: Lumen | None, turn_rad: float = 0.0, mirror: bool = False
     ) -> Plane:
-        rot = camera_rotation(world.backbone_m(), BASE_UP)
-        tip = world.tip_state().position_m.copy()
-        right, up, forward = rot[:, 0], -rot[:, 1], rot[:, 2]
+        # the camera's true axes: the harness sees what the image shows
+        state = world.tip_state()
+        tip = state.position_m.copy()
+        right, up, forward = state.image_right, state.image_up, state.forward
         e1 = right
         if lumen is not None:
             centre, _, _ = lumen.nearest(tip[None, :])
@@ -371,8 +370,10 @@ def run_one(
                 world.set_insertion_velocity(out.insertion_m_s)
         else:
             assert teleop is not None
-            rot = camera_rotation(bb, BASE_UP)
-            e_right, e_up = float(err @ rot[:, 0]), float(err @ -rot[:, 1])
+            # the ideal operator steers by what the image shows: the camera's true axes (an
+            # estimate from the backbone flips in the trachea unless carried over time)
+            view = world.tip_state()
+            e_right, e_up = float(err @ view.image_right), float(err @ view.image_up)
             hat = (
                 int(np.sign(e_right)) if abs(e_right) > deadband_m else 0,
                 int(np.sign(e_up)) if abs(e_up) > deadband_m else 0,

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -15,7 +17,12 @@ from bris.services.mpc.core import (
     TipReferenceInput,
 )
 from bris.services.mpc.loading import load_model
-from bris.services.mpc.reference import ReferenceTracker, camera_rotation
+from bris.services.mpc.reference import (
+    ProximalUp,
+    ReferenceTracker,
+    camera_rotation,
+    proximal_tangent,
+)
 from bris.services.synthetic.core import backbone_points, tip_state
 
 PERIOD_NS = 20_000_000
@@ -181,3 +188,24 @@ def test_re_engaging_after_release_starts_from_the_measured_torques() -> None:
     assert out.tendon_torque_nm is not None
     step = cfg.fallback_tendon_rate_nm_s * cfg.mpc.dt_s
     np.testing.assert_allclose(out.tendon_torque_nm, [0.15 - step, 0.02, 0.02, 0.02])
+
+
+def test_the_proximal_up_is_carried_through_a_bend_that_points_the_segment_along_base_up() -> None:
+    """Past 90° of bend toward ``base_up`` (the trachea, seen from the mount) projecting
+    ``base_up`` flips the image; carried over time it turns with the scope."""
+    base_up = np.array([0.0, 0.0, -1.0])
+
+    def segment(angle: float) -> np.ndarray:  # straight, its direction turned about +y
+        return np.outer(np.linspace(0.0, 0.1, 48), [math.cos(angle), 0.0, -math.sin(angle)])
+
+    carried = ProximalUp(base_up)
+    angles = np.radians(np.linspace(0.0, 100.0, 101))
+    for angle in angles:
+        up = carried.update(proximal_tangent(segment(float(angle))))
+    a = float(angles[-1])
+    truth = np.array([-math.sin(a), 0.0, -math.cos(a)])  # (0, 0, -1) turned with the scope
+    assert np.allclose(up, truth, atol=1e-9)
+    projected = ProximalUp(base_up).update(proximal_tangent(segment(a)))
+    assert np.allclose(projected, -truth, atol=1e-9)  # what a fresh projection gives
+    rot = camera_rotation(segment(a), up)
+    assert np.allclose(rot[:, 1], -truth, atol=1e-9)  # image down
