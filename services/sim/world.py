@@ -251,16 +251,21 @@ class SimWorld:
         #: track the ET tube follows once it is past the FOB's tip.
         self._tip_track: list[tuple[float, np.ndarray]] = []
         self._deepest: tuple[float, np.ndarray] = (-math.inf, np.zeros(3))
+        #: the tip's forward direction at the deepest point: the track goes on straight there
+        self._deepest_forward = np.array([1.0, 0.0, 0.0])
         self._record_track()
 
     def _record_track(self) -> None:
         depth = float(self.data.qpos[self._insert_qpos])
+        deeper = depth > self._deepest[0]
         if not self._tip_track or depth > self._tip_track[-1][0] + TRACK_STEP_M:
             self._tip_track.append((depth, self.data.site_xpos[self._tip_site].copy()))
             self._deepest = self._tip_track[-1]
-        elif depth > self._deepest[0]:
+        elif deeper:
             # the deepest point, between samples: the track reaches as far as the tip went
             self._deepest = (depth, self.data.site_xpos[self._tip_site].copy())
+        if deeper:
+            self._deepest_forward = self.data.xmat[self._tip_body].reshape(3, 3)[:, 2].copy()
 
     # ------------------------------------------------------------------ time and stepping
     @property
@@ -438,7 +443,9 @@ class SimWorld:
             out: np.ndarray = _polyline_at(nodes, self._link_s, np.array([max(0.0, s)]))[0]
             return out
         # Past the FOB's tip the tube lies on the track the tip made on its way in (the FOB
-        # withdrawn through it, or the tube railroaded beyond it), then straight on.
+        # withdrawn through it, or the tube railroaded beyond it), then straight on from the
+        # deepest point the tip reached, the way the tip pointed there (not from where the
+        # withdrawn FOB's tip is now: the tube does not follow it back round the bend).
         along = s - total + self.insertion_m  # the FOB axis position that tip track needs
         track = self._tip_track
         if track and self._deepest[0] > track[-1][0]:
@@ -450,6 +457,10 @@ class SimWorld:
                 [np.interp(along, depths, points[:, k]) for k in range(3)]
             )
             return on_track
+        if track:
+            last_depth, last_point = track[-1]
+            ahead: np.ndarray = last_point + (along - last_depth) * self._deepest_forward
+            return ahead
         forward = self.data.xmat[self._tip_body].reshape(3, 3)[:, 2]
         beyond: np.ndarray = nodes[-1] + (s - total) * forward
         return beyond

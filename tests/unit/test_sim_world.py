@@ -183,6 +183,23 @@ def test_et_tube_stays_on_the_fob_track_when_the_fob_is_withdrawn(world: SimWorl
     assert np.linalg.norm(straight - railroaded) > 0.01
 
 
+def test_et_tube_railroaded_past_the_fob_tip_stays_there_when_the_fob_is_withdrawn(
+    world: SimWorld,
+) -> None:
+    world.reset()
+    world.set_insertion_target(0.12)  # round the oropharyngeal bend
+    world.step(2000)
+    world.set_et_target(world.insertion_m + world.et_home_gap_m + 0.004)  # 4 mm past the tip
+    world.step(1500)
+    railroaded = world.et_tip_position_m()
+    assert np.linalg.norm(railroaded - world.tip_state().position_m) == pytest.approx(
+        0.004, abs=0.002
+    )
+    world.set_insertion_target(0.0)  # withdrawn back round the bend
+    world.step(1500)
+    assert np.linalg.norm(world.et_tip_position_m() - railroaded) < 0.003
+
+
 def test_render_gives_sane_rgb_and_metric_depth(world: SimWorld) -> None:
     world.reset()
     g = world.geometry
