@@ -88,6 +88,9 @@ services:
     image: eclipse/zenoh:1.10.2
     command: ["-c", "/etc/zenoh/router.json5"]
     network_mode: host
+    # Receive/transmit threads so a dead workstation link cannot freeze the router for
+    # Zenoh's 10 s TLS linger (the file says why).
+    env_file: deploy/config/router.env
     volumes:
       - ./deploy/zenoh/jetson-router.json5:/etc/zenoh/router.json5:ro
       - ./deploy/certs/out/router:/etc/bris/tls:ro
@@ -260,6 +263,7 @@ services:
     profiles: [sim, synthetic]
     image: eclipse/zenoh:1.10.2
     command: ["-c", "/etc/zenoh/router.json5"]
+    env_file: deploy/config/router.env
     volumes:
       - ./deploy/zenoh/router.json5:/etc/zenoh/router.json5:ro
     ports:

@@ -17,7 +17,8 @@ service's health message arrives in time with a live state, else 1: what compose
 healthcheck runs inside each container.
 
 ``router`` and ``client`` run until their stdin closes or SIGTERM, so they die with the
-process that started them. /etc/bris/tls in a config is replaced by ``--tls-dir`` (an
+process that started them. Run ``router`` with deploy/config/router.env in its environment
+(ZENOH_RUNTIME), as compose runs zenohd. /etc/bris/tls in a config is replaced by ``--tls-dir`` (an
 identity folder from deploy/certs/make-test-certs.sh).
 """
 
@@ -172,7 +173,8 @@ def _client_settings(args: argparse.Namespace, tmp: Path) -> ZenohSettings:
         loaded = zenoh.Config.from_file(str(config))
         loaded.insert_json5("connect/timeout_ms", json.dumps(args.connect_timeout_ms))
         config.write_text(str(loaded), encoding="utf-8")
-    return ZenohSettings(mode="client", connect=tuple(args.connect), listen=(), config_file=config)
+    # Mode and listen endpoints come from the client config (the single source).
+    return ZenohSettings(connect=tuple(args.connect), config_file=config)
 
 
 def run_client(args: argparse.Namespace) -> int:

@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import zenoh
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from bris.shared.bus.transport import (
     Closeable,
@@ -32,15 +32,38 @@ _PRIORITY = {
 }
 
 
+#: A session's values for the fields below when neither its settings nor its config_file
+#: set them: the embedded, loopback-only peer (no flag at all runs the whole stack so).
+EMBEDDED_DEFAULTS: dict[str, Any] = {
+    "mode": "peer",
+    "listen": ("tcp/127.0.0.1:0",),
+    "multicast_scouting": False,
+}
+
+
 class ZenohSettings(BaseModel):
-    """How a service joins Zenoh. The defaults are the embedded, loopback-only peer."""
+    """How a service joins Zenoh. Without a config_file: the embedded, loopback-only peer.
+
+    With a ``config_file`` (deploy/zenoh/*.json5) the file is the one source: a field left
+    unset (None) takes the file's value, and the embedded default only where the file has
+    none; a field set here (file, env ``BRIS__ZENOH__*`` or ``--set``) wins over the file.
+    """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    mode: Literal["peer", "client", "router"] = "peer"
-    connect: tuple[str, ...] = Field(default=(), description="endpoints, e.g. tcp/127.0.0.1:7447")
-    listen: tuple[str, ...] = Field(default=("tcp/127.0.0.1:0",), description="endpoints")
-    multicast_scouting: bool = False
+    mode: Literal["peer", "client", "router"] | None = Field(
+        default=None, description="None: the config_file's, else peer"
+    )
+    connect: tuple[str, ...] = Field(
+        default=(), description="endpoints, e.g. tcp/127.0.0.1:7447; empty: the config_file's"
+    )
+    listen: tuple[str, ...] | None = Field(
+        default=None,
+        description="endpoints (empty: none); None: the config_file's, else tcp/127.0.0.1:0",
+    )
+    multicast_scouting: bool | None = Field(
+        default=None, description="None: the config_file's, else off"
+    )
     drop_wait_us: int | None = Field(
         default=10_000,
         ge=0,
@@ -48,12 +71,28 @@ class ZenohSettings(BaseModel):
         description=(
             "how long a DROP-congested sample waits for queue space before it is dropped; "
             "Zenoh's 1 ms default loses samples whenever a loaded host is late to schedule "
-            "the transmit task, which the recorder's zero-loss goal cannot afford"
+            "the transmit task, which the recorder's zero-loss goal cannot afford "
+            "(None: the config_file's, else Zenoh's)"
         ),
     )
     config_file: Path | None = Field(
-        default=None, description="a full Zenoh JSON5 config (deploy/zenoh/*); fields above win"
+        default=None, description="a full Zenoh JSON5 config (deploy/zenoh/*); fields set win"
     )
+
+    @model_validator(mode="before")
+    @classmethod
+    def _embedded_without_a_file(cls, data: Any) -> Any:
+        # Without a file the fields read what the session gets (settings.mode == "peer"),
+        # exactly as before the file-aware defaults.
+        if isinstance(data, dict) and data.get("config_file") is None:
+            unset = {k: v for k, v in EMBEDDED_DEFAULTS.items() if data.get(k) is None}
+            return {**data, **unset}
+        return data
+
+
+def _unset_in(config: zenoh.Config, key: str, pristine: zenoh.Config) -> bool:
+    """Whether a loaded config left ``key`` at Zenoh's own default (the file did not set it)."""
+    return bool(config.get_json(key) == pristine.get_json(key))
 
 
 def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
@@ -61,12 +100,26 @@ def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
         config = zenoh.Config.from_file(str(settings.config_file))
     else:
         config = zenoh.Config()
-    config.insert_json5("mode", json.dumps(settings.mode))
+    pristine = zenoh.Config()
+    given: dict[str, Any] = {
+        "mode": settings.mode,
+        "listen": None if settings.listen is None else list(settings.listen),
+        "multicast_scouting": settings.multicast_scouting,
+    }
+    keys = {
+        "mode": "mode",
+        "listen": "listen/endpoints",
+        "multicast_scouting": "scouting/multicast/enabled",
+    }
+    for name, key in keys.items():
+        value = given[name]
+        if value is None and _unset_in(config, key, pristine):
+            default = EMBEDDED_DEFAULTS[name]
+            value = list(default) if isinstance(default, tuple) else default
+        if value is not None:
+            config.insert_json5(key, json.dumps(value))
     if settings.connect:
         config.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
-    if settings.listen:
-        config.insert_json5("listen/endpoints", json.dumps(list(settings.listen)))
-    config.insert_json5("scouting/multicast/enabled", json.dumps(settings.multicast_scouting))
     if settings.drop_wait_us is not None:
         config.insert_json5(
             "transport/link/tx/queue/congestion_control/drop/wait_before_drop",

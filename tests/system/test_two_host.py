@@ -12,7 +12,9 @@ receive time compare directly).
 Measured and printed (run with ``-s`` to see them): an assessment's one-way latency across
 the link (p50/p99, the stand-in at 50 Hz on a quiet machine); a FOB frame at the router →
 the real perception's assessment of it back there; after the link is cut, when the router
-drops perception's liveliness and when the supervisor's fault and safety state say so.
+drops perception's liveliness and when the supervisor's fault and safety state say so,
+and the longest gap in the supervisor's 10 Hz state (a router frozen by the dead links'
+close, deploy/config/router.env, fails the test).
 Asserted: assessments cross the link in order; approved commands, the e-stop, another
 service's health and liveliness from the perception identity never reach the router's
 subscribers, while the same puts from the supervisor, console and e-stop identities do;
@@ -20,11 +22,15 @@ peers with a certificate from another CA, or none, get no session.
 
 Needs root and ``ip netns`` (skipped with the reason otherwise). Namespaces, links and
 processes are removed by the fixture's finalizer whatever happens.
-BRIS_TWO_HOST_PERCEPTION_SET='weights=PATH;device=cuda' passes settings to perception.
+BRIS_TWO_HOST_PERCEPTION_SET='weights=PATH;device=cuda' passes settings to perception;
+BRIS_TWO_HOST_ROUTER_RUNTIME replaces the router's ZENOH_RUNTIME (deploy/config/router.env;
+empty: Zenoh's defaults, with which a cut link can freeze the router for 10 s and the link
+cut test fails).
 """
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import secrets
@@ -48,6 +54,10 @@ CERTS_SCRIPT = ROOT / "deploy" / "certs" / "make-test-certs.sh"
 ROUTER_CONFIG = ROOT / "deploy" / "zenoh" / "jetson-router.json5"
 CLIENT_CONFIG = ROOT / "deploy" / "zenoh" / "workstation-client.json5"
 JETSON_CLIENT_CONFIG = ROOT / "deploy" / "zenoh" / "jetson-client.json5"
+#: Perception's own client config on the workstation (compose.yaml mounts it).
+PERCEPTION_CLIENT_CONFIG = ROOT / "deploy" / "zenoh" / "perception-client.json5"
+#: The router's environment as compose gives it (its Zenoh runtime threads: the file says why).
+ROUTER_ENV = ROOT / "deploy" / "config" / "router.env"
 
 #: The link between the namespaces: addresses exist only inside them.
 CTL_ADDR = "10.87.0.1"
@@ -146,7 +156,9 @@ class TwoHosts:
     #: Router events up to here were logged with only the router and the stand-in running.
     quiet_events: int = 0
 
-    def start(self, name: str, netns: str, args: list[str]) -> Proc:
+    def start(
+        self, name: str, netns: str, args: list[str], env: dict[str, str] | None = None
+    ) -> Proc:
         stderr_path = self.work / f"{name}.log"
         process = subprocess.Popen(
             ["ip", "netns", "exec", netns, sys.executable, str(NETCHECK), *args],
@@ -154,7 +166,7 @@ class TwoHosts:
             stdout=subprocess.PIPE,
             stderr=stderr_path.open("wb"),
             cwd=ROOT,
-            env={**os.environ, "PYTHONPATH": str(ROOT)},
+            env={**os.environ, "PYTHONPATH": str(ROOT), **(env or {})},
         )
         assert process.stdout is not None
         proc = Proc(name, process, EventLog(process.stdout), stderr_path)
@@ -244,6 +256,26 @@ def _remove_namespaces(tag: str) -> None:
     _ip("link", "del", f"bc{tag}")  # only if it never moved into its namespace
 
 
+def _env_file(path: Path) -> dict[str, str]:
+    """NAME=VALUE lines of a compose env file (no quoting, # comments)."""
+    pairs = {}
+    for line in path.read_text(encoding="utf-8").splitlines():
+        if line.strip() and not line.lstrip().startswith("#"):
+            name, _, value = line.partition("=")
+            pairs[name.strip()] = value.strip()
+    return pairs
+
+
+def _router_env() -> dict[str, str]:
+    """deploy/config/router.env; BRIS_TWO_HOST_ROUTER_RUNTIME replaces its ZENOH_RUNTIME
+    (empty: Zenoh's default threads) to compare a router without the fix."""
+    env = _env_file(ROUTER_ENV)
+    runtime = os.environ.get("BRIS_TWO_HOST_ROUTER_RUNTIME")
+    if runtime is not None:
+        env["ZENOH_RUNTIME"] = runtime or "()"  # Zenoh rejects an empty value
+    return env
+
+
 def _namespaces_unavailable() -> str | None:
     if shutil.which("ip") is None:
         return "no `ip` command (iproute2)"
@@ -293,6 +325,7 @@ def hosts(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TwoHosts]:
                     "--listen",
                     f"tls/0.0.0.0:{PORT}",
                 ],
+                env=_router_env(),
             )
             rig.router.log.wait_for(
                 lambda evs: any(e["event"] == "ready" for e in evs), "the router to listen"
@@ -466,15 +499,19 @@ def _start_service(
     """A real BRIS service (``bris run``) in a namespace: a TLS client of the router with
     the identity's certificate, through the host's client config as deployed."""
     jetson = netns == hosts.ctl
-    template = JETSON_CLIENT_CONFIG if jetson else CLIENT_CONFIG
+    template = (
+        JETSON_CLIENT_CONFIG
+        if jetson
+        else PERCEPTION_CLIENT_CONFIG
+        if service == "perception"
+        else CLIENT_CONFIG
+    )
     config = hosts.work / f"{name or service}-client.json5"
     text = template.read_text(encoding="utf-8")
     config.write_text(text.replace("/etc/bris/tls", str(hosts.certs / identity)))
     endpoint = LOCAL_ROUTER_ENDPOINT if jetson else ROUTER_ENDPOINT
     assignments = [
         f"rig={RIG}",
-        "zenoh.mode=client",
-        "zenoh.listen=[]",
         f"zenoh.connect={json.dumps([endpoint])}",
         f"zenoh.config_file={config}",
         *settings,
@@ -625,8 +662,6 @@ def _start_health_probes(hosts: TwoHosts) -> None:
     config = hosts.work / "supervisor-client.json5"
     settings = [
         f"rig={RIG}",
-        "zenoh.mode=client",
-        "zenoh.listen=[]",
         f"zenoh.connect={json.dumps([LOCAL_ROUTER_ENDPOINT])}",
         f"zenoh.config_file={config}",
     ]
@@ -649,6 +684,34 @@ def test_the_compose_healthcheck_probe_over_tls(hosts: TwoHosts) -> None:
     assert codes["no-such-service"] == 1, probes["probe-no-such-service"].stderr()
 
 
+#: How long the link cut's consequences may take to reach the router's listener: ten leases
+#: (500 ms) for the router to drop perception and the supervisor to react, yet below Zenoh's
+#: 10 s TLS linger, so a router frozen by a dead link's close (deploy/config/router.env)
+#: fails here instead of passing late. The measured times are printed.
+REACTION_WAIT_S = 5.0
+#: After the cut, the supervisor's state must still arrive later than this: four leases past
+#: the router closing the dead links (about one lease after the cut).
+STILL_ROUTING_AFTER_S = 2.5
+
+
+def _traffic(events: list[dict[str, Any]], cut_ns: int) -> str:
+    """What a router log holds, for a failure message: per key and source the count and
+    the last arrival relative to the cut, and every liveliness change."""
+    seen: dict[tuple[str, str], tuple[int, float]] = {}
+    lines = []
+    for e in events:
+        t_ms = (e.get("recv_mono_ns", e.get("mono_ns", cut_ns)) - cut_ns) / 1e6
+        if e["event"] == "put":
+            k = (e["key"].removeprefix(f"bris/{RIG}/"), str(e.get("source")))
+            seen[k] = (seen.get(k, (0, 0.0))[0] + 1, t_ms)
+        elif e["event"] == "alive":
+            lines.append(
+                f"{e['key'].rsplit('/', 1)[-1]} {'up' if e['alive'] else 'down'} {t_ms:+.0f} ms"
+            )
+    lines += [f"{key}@{src} n={n} last {t:+.0f} ms" for (key, src), (n, t) in sorted(seen.items())]
+    return "; ".join(lines)
+
+
 def test_cutting_the_link_drops_perception_and_the_supervisor_reacts(hosts: TwoHosts) -> None:
     """Runs last in this module: the link stays cut. The supervisor expects perception only,
     so it arms once perception is there; cutting the link must take perception away."""
@@ -667,14 +730,26 @@ def test_cutting_the_link_drops_perception_and_the_supervisor_reacts(hosts: TwoH
             and not states[-1].get("missing_services")
         )
 
-    def reacted(evs: list[dict[str, Any]]) -> bool:
-        return bool(_alive(evs, "perception", False)) and (
-            supervisor is None
-            or all(
-                any(_supervisor_says_perception_lost(e, path) for e in evs)
-                for path in ("safety/fault", "safety/state")
-            )
+    def still_routing(evs: list[dict[str, Any]]) -> bool:
+        """The supervisor's 10 Hz state still reaches the router well after the dead links
+        were closed: a router frozen by their close (deploy/config/router.env) takes in
+        nothing for 10 s, and the reaction alone may slip in just before it freezes."""
+        after_ns = cut_ns + round(STILL_ROUTING_AFTER_S * 1e9)
+        return any(
+            _from_supervisor(e, "safety/state") is not None and e["recv_mono_ns"] > after_ns
+            for e in evs
         )
+
+    def reacted(evs: list[dict[str, Any]]) -> bool:
+        if not _alive(evs, "perception", False):
+            return False
+        if supervisor is None:
+            return True
+        said = all(
+            any(_supervisor_says_perception_lost(e, path) for e in evs)
+            for path in ("safety/fault", "safety/state")
+        )
+        return said and still_routing(evs)
 
     with_supervisor = " (and the supervisor armed with it)" if supervisor else ""
     router.log.wait_for(ready, f"perception alive{with_supervisor}", 60.0)
@@ -682,11 +757,18 @@ def test_cutting_the_link_drops_perception_and_the_supervisor_reacts(hosts: TwoH
     cut_ns = time.monotonic_ns()
     result = _ip("-n", hosts.gpu, "link", "set", hosts.gpu_link, "down")
     assert result.returncode == 0, result.stderr
-    # A generous wait: the figures below are the measurement; on a loaded two-core machine
-    # the router-side listener once saw the supervisor's fault and state only after 10 s.
-    events = router.log.wait_for(
-        reacted, f"perception's loss seen{with_supervisor}", 30.0, cut_index
-    )
+    try:
+        events = router.log.wait_for(
+            reacted, f"perception's loss seen{with_supervisor}", REACTION_WAIT_S, cut_index
+        )
+    except AssertionError as exc:
+        before = router.log.since(0)[:cut_index]
+        after = router.log.since(cut_index)
+        raise AssertionError(
+            f"{exc}\nrouter events before the cut ({len(before)}): {_traffic(before, cut_ns)}"
+            f"\nafter ({len(after)}): {_traffic(after, cut_ns)}"
+            f"\nsupervisor log:\n{supervisor.stderr() if supervisor else ''}"
+        ) from None
     gone = _alive(events, "perception", False)[0]
     detection_ms = (gone["mono_ns"] - cut_ns) / 1e6
     assert detection_ms > 0
@@ -701,6 +783,14 @@ def test_cutting_the_link_drops_perception_and_the_supervisor_reacts(hosts: TwoH
             f"state {(state['recv_mono_ns'] - cut_ns) / 1e6:.0f} ms after (level="
             f"{fields.get('level')}, missing={fields.get('missing_services')})"
         )
+        states = [cut_ns] + [
+            e["recv_mono_ns"] for e in events if _from_supervisor(e, "safety/state") is not None
+        ]
+        gap_ms = max(b - a for a, b in itertools.pairwise(states)) / 1e6
+        figures += f"; longest gap in its 10 Hz state at the router after the cut {gap_ms:.0f} ms"
     else:
         figures += " (no supervisor registered: liveliness only)"
     print(f"\nlink cut (lease 500 ms, 4 keep-alives per lease): {figures}")
+    if os.environ.get("BRIS_TWO_HOST_TRAFFIC"):
+        print(f"router traffic before the cut: {_traffic(router.log.since(0)[:cut_index], cut_ns)}")
+        print(f"after: {_traffic(router.log.since(cut_index), cut_ns)}")

@@ -66,10 +66,11 @@ def _instance(service: dict[str, Any]) -> str | None:
 
 
 def _mounts(service: dict[str, Any]) -> dict[str, str]:
-    """Container path → host path, for bind mounts given as strings."""
+    """Container path → host path, for bind mounts given as strings (``${X:-default}``
+    read as its default, whose ``:-`` is no separator)."""
     out = {}
     for volume in service.get("volumes", []):
-        parts = volume.split(":")
+        parts = _interpolate(volume).split(":")
         out[parts[1]] = parts[0]
     return out
 
@@ -167,10 +168,11 @@ def test_two_host_containers_carry_their_own_identity_and_tls_client_config() ->
         client = mounts.get(CLIENT_CONFIG_MOUNT, "")
         expected = "jetson-client" if "jetson" in profiles else "client"
         assert client.startswith("./deploy/zenoh/") and expected in client, (name, client)
-        env = (ROOT / service["env_file"]).read_text(encoding="utf-8")
-        assert f"BRIS__ZENOH__CONFIG_FILE={CLIENT_CONFIG_MOUNT}" in env
-        assert "BRIS__ZENOH__MODE=client" in env and "BRIS__ZENOH__LISTEN=[]" in env
-        assert 'BRIS__ZENOH__CONNECT=["tls/' in env
+        env = _env_file(ROOT / service["env_file"])
+        assert env.get("BRIS__ZENOH__CONFIG_FILE") == CLIENT_CONFIG_MOUNT, name
+        # The mounted client config is the single source of mode, endpoints and TLS: a
+        # BRIS__ZENOH__* beside it would silently win over the file.
+        assert [k for k in env if k.startswith("BRIS__ZENOH__")] == ["BRIS__ZENOH__CONFIG_FILE"]
 
 
 def test_nothing_that_can_move_the_rig_restarts_by_itself() -> None:
@@ -260,3 +262,24 @@ def test_every_container_command_is_a_valid_configuration_of_its_service() -> No
             )
         except ConfigError as exc:
             raise AssertionError(f"{name}: {exc}") from None
+
+
+def test_perception_runs_its_own_configs_and_reads_weights_from_a_read_only_mount() -> None:
+    """The workstation's perception container: its engineer's config and Zenoh client file,
+    and the Depth Anything weights folder that config names (docs/perception.md) mounted
+    read-only, so nothing in the container can alter or replace the model."""
+    import tomllib
+
+    service = _services()["perception"]
+    command = service["command"]
+    inside = command[command.index("--config") + 1]
+    mounts = _mounts(service)
+    assert mounts[inside] == "./deploy/config/perception-workstation.toml"
+    assert mounts[CLIENT_CONFIG_MOUNT] == "./deploy/zenoh/perception-client.json5"
+    config = tomllib.loads((ROOT / mounts[inside]).read_text(encoding="utf-8"))
+    weights = config["weights"]
+    volumes = [_interpolate(v).split(":") for v in service["volumes"]]  # with the modes
+    holding = [v for v in volumes if weights.startswith(v[1].rstrip("/") + "/")]
+    assert holding, f"nothing mounted over the weights folder {weights}"
+    assert holding[0][2:] == ["ro"], f"weights mount {':'.join(holding[0])} is writable"
+    assert config["zenoh"] == {"config_file": CLIENT_CONFIG_MOUNT}, "the client file is the source"

@@ -29,8 +29,11 @@ CLIENTS = [
     ZENOH_DIR / "workstation-client.json5",
     ZENOH_DIR / "perception-client.json5",  # the perception service's own (deploy/config)
 ]
-#: The clients compose starts at boot, possibly before the router listens.
-BOOT_CLIENTS = CLIENTS[:2]
+#: The clients compose starts at boot, possibly before the router listens: all of them.
+BOOT_CLIENTS = CLIENTS
+#: The router's environment (compose.yaml's router env_file): its Zenoh runtime threads.
+ROUTER_ENV = ROOT / "deploy" / "config" / "router.env"
+COMPOSE = ROOT / "compose.yaml"
 CERTS_SCRIPT = ROOT / "deploy" / "certs" / "make-test-certs.sh"
 RIG = "rig1"
 #: A dead host must be found in under this (the issue's goal).
@@ -274,3 +277,42 @@ def test_everyone_may_subscribe_and_receive_but_nobody_else_gets_in(acl: Acl) ->
     stranger = "someone-else"
     assert not acl.rules_for(stranger)
     assert not acl.allows(stranger, "declare_subscriber", "bris/**")
+
+
+def _runtime_workers(spec: str, runtime: str) -> int:
+    """worker_threads of one runtime in a ZENOH_RUNTIME value (RON), else Zenoh's default."""
+    default = {"rx": 2, "tx": 1}[runtime]
+    found = re.search(rf"\b{runtime}\s*:\s*\(([^)]*)\)", spec)
+    if not found:
+        return default
+    workers = re.search(r"worker_threads\s*:\s*(\d+)", found.group(1))
+    return int(workers.group(1)) if workers else default
+
+
+def test_a_dead_workstation_cannot_freeze_the_router() -> None:
+    """Zenoh 1.10 closes a dead TLS link with a 10 s SO_LINGER on a receive worker (see
+    deploy/config/router.env): the router needs more workers than the workstation has
+    sessions, or one cable pull stops everything it takes in for 10 s."""
+    import yaml
+
+    env = dict(
+        line.split("=", 1)
+        for line in ROUTER_ENV.read_text(encoding="utf-8").splitlines()
+        if line.strip() and not line.startswith("#")
+    )
+    spec = env["ZENOH_RUNTIME"]
+    compose = yaml.safe_load(COMPOSE.read_text(encoding="utf-8"))
+    services = compose["services"]
+    assert services["router"].get("env_file") == "deploy/config/router.env"
+    workstation = [n for n, s in services.items() if "workstation" in s.get("profiles", [])]
+    assert workstation, "no workstation containers in compose.yaml"
+    # Each dying session may hold one worker; one must stay free for everyone else, and the
+    # two-host test adds a stand-in perception and probes beside the workstation's services.
+    assert _runtime_workers(spec, "rx") > len(workstation) + 2
+    assert _runtime_workers(spec, "tx") > len(workstation)
+
+
+def test_the_runtime_spec_parser() -> None:
+    assert _runtime_workers("(rx: (worker_threads: 8), tx: (worker_threads: 4))", "rx") == 8
+    assert _runtime_workers("(rx: (worker_threads: 8), tx: (worker_threads: 4))", "tx") == 4
+    assert _runtime_workers("(app: (worker_threads: 3))", "rx") == 2
