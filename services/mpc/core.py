@@ -228,6 +228,19 @@ class MpcCore:
             pred = np.vstack([traj[0][2:, :3], traj[0][-1:, :3]])
         return lumen_stages(self.lumen, pred, self.config.mpc.limits.lumen_margin_m)
 
+    def _insertion_cap(self) -> float | None:
+        """The fastest the operator's stick lets the FOB advance, m/s: a camera-frame
+        velocity reference's forward component, and no advance at all while it holds or
+        withdraws (the MPC steers the tip; how far in the scope goes is the operator's
+        call — a caught tip once had the MPC pushing on while the operator backed off).
+        None: no cap (a rig-frame or position reference, or a preview)."""
+        ref = self._reference
+        if ref is None or ref.mode != "velocity" or ref.frame_id != CAMERA_FRAME:
+            return None
+        if ref.velocity_m_s is None:
+            return None
+        return max(0.0, float(ref.velocity_m_s[2]))
+
     def finish(self, proposal: Proposal, solve_time_s: float) -> Output:
         cfg = self.config
         status = proposal.reason
@@ -244,6 +257,9 @@ class MpcCore:
             else:
                 status = MpcStatus.OK
                 command = result.u[0].copy()
+                cap = self._insertion_cap()
+                if cap is not None and command[4] > cap:
+                    command[4] = cap
         assert status is not None
         diag = (status, cost, iterations, solve_time_s)
         if command is not None:

@@ -80,6 +80,9 @@ class OperatorProfile(BaseModel):
         default=0.001, ge=0.0, description="insertion gained in the window below this: stuck"
     )
     unstick_back_m: float = Field(default=0.01, gt=0.0, description="backed off when stuck")
+    unstick_timeout_s: float = Field(
+        default=6.0, gt=0.0, description="backing off gains nothing this long: go on"
+    )
     press_s: float = Field(default=0.2, gt=0.0, le=2.0, description="a button is held this long")
     request_retry_s: float = Field(
         default=1.0, gt=0.0, description="a refused phase request is asked again this late"
@@ -165,8 +168,9 @@ class SimulatedOperator:
     _delay_s: float = 0.0
     #: (since, insertion then) while pushing forward; None while not pushing.
     _push_from: tuple[float, float] | None = None
-    #: Backing off after getting stuck, down to this insertion.
+    #: Backing off after getting stuck, down to this insertion, until this time at most.
     _unstick_to_m: float | None = None
+    _unstick_until_s: float = 0.0
 
     def __post_init__(self) -> None:
         self._rng = np.random.default_rng(self.seed)
@@ -246,7 +250,7 @@ class SimulatedOperator:
     def _navigate(self, now_s: float, seen: Percept) -> tuple[float, Hat, bool, bool]:
         p = self.profile
         if self._unstick_to_m is not None:
-            if seen.fob_insertion_m > self._unstick_to_m:
+            if seen.fob_insertion_m > self._unstick_to_m and now_s < self._unstick_until_s:
                 return -p.withdraw_stick, (0, 0), False, False  # tip relaxed, backing off
             self._unstick_to_m = None
         forward, hat, done, started = self._guide(now_s, seen)
@@ -258,6 +262,7 @@ class SimulatedOperator:
             if seen.fob_insertion_m - self._push_from[1] < p.stuck_progress_m:
                 self._push_from = None
                 self._unstick_to_m = seen.fob_insertion_m - p.unstick_back_m
+                self._unstick_until_s = now_s + p.unstick_timeout_s
                 self._on_target_since_s = None
                 return -p.withdraw_stick, (0, 0), False, True
             self._push_from = (now_s, seen.fob_insertion_m)

@@ -209,3 +209,19 @@ def test_the_proximal_up_is_carried_through_a_bend_that_points_the_segment_along
     assert np.allclose(projected, -truth, atol=1e-9)  # what a fresh projection gives
     rot = camera_rotation(segment(a), up)
     assert np.allclose(rot[:, 1], -truth, atol=1e-9)  # image down
+
+
+@pytest.mark.parametrize(("forward_m_s", "cap_m_s"), [(0.0, 0.0), (-0.004, 0.0), (0.003, 0.003)])
+def test_the_mpc_never_inserts_faster_than_the_operator_asks(
+    forward_m_s: float, cap_m_s: float
+) -> None:
+    core = MpcCore(ControllerConfig(), _model())
+    outs = []
+    for k in range(12):
+        _feed(core, k, reference=False)
+        core.on_reference(_velocity_ref((0.004, 0.0, forward_m_s)), k * PERIOD_NS)
+        outs.append(_period(core, k))
+    solved = [o for o in outs if o.status is MpcStatus.OK]
+    assert solved and all(
+        o.insertion_m_s is not None and o.insertion_m_s <= cap_m_s + 1e-12 for o in solved
+    )

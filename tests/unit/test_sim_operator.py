@@ -221,3 +221,11 @@ def test_a_direction_projects_into_the_fob_view(
 ) -> None:
     u, v = project(np.array(direction), 256, 100.0)
     assert u == pytest.approx(expected[0]) and v == pytest.approx(expected[1])
+
+
+def test_backing_off_that_gains_nothing_gives_up_after_a_while() -> None:
+    run = Run(reaction_time_s=0.0, stuck_window_s=1.0, unstick_timeout_s=2.0)
+    caught = allowing(Phase.NAVIGATION, cue=Cue.ADVANCE, fob_insertion_m=0.15)
+    out = run.hold(caught, 2.5)  # stuck after the window; then the axis will not move back
+    assert sum(a.withdrawal_started for a in out) == 1 and out[-1].axes[1] < 0
+    assert run.hold(caught, 1.0)[-1].axes[1] > 0  # 2 s of backing off gained nothing: go on
