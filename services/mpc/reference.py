@@ -56,10 +56,11 @@ def _rotate_minimal(v: np.ndarray, from_t: np.ndarray, to_t: np.ndarray) -> np.n
     return out
 
 
-def proximal_tangent(backbone_m: np.ndarray) -> np.ndarray:
-    """The unit tangent at the backbone's proximal end."""
+def proximal_tangent(backbone_m: np.ndarray, span: int = 8) -> np.ndarray:
+    """The unit tangent at the backbone's proximal end, over its first ``span`` intervals
+    (≈ 17 mm of a 10 cm sensor: one interval's direction is mostly the sensor's noise)."""
     pts = np.asarray(backbone_m, dtype=float)
-    for k in range(1, len(pts)):
+    for k in range(min(span, len(pts) - 1), 0, -1):
         d = pts[k] - pts[0]
         if float(np.linalg.norm(d)) > 1e-9:
             return _unit(d)
@@ -69,9 +70,15 @@ def proximal_tangent(backbone_m: np.ndarray) -> np.ndarray:
 @dataclass
 class ProximalUp:
     """Image-up at the proximal end of the sensed segment, followed over time (see the
-    module notes): ``base_up`` projected at the first update, then carried along."""
+    module notes). Each update projects ``base_up`` onto the plane across the tangent and
+    takes the sign that continues the last estimate (a bend in the plane of ``base_up``
+    turns the true up into minus the projection past 90°); where the tangent lies within
+    ``degenerate`` (sine) of ``base_up`` the projection says nothing and the last estimate
+    is carried by the minimal rotation between the tangents instead. Projecting wherever
+    it can keeps the sensor's noise from accumulating into a drift of the roll."""
 
     base_up: np.ndarray
+    degenerate: float = 0.3
     _tangent: np.ndarray | None = None
     _up: np.ndarray | None = None
 
@@ -85,15 +92,21 @@ class ProximalUp:
 
     def update(self, tangent: np.ndarray) -> np.ndarray:
         t = _unit(np.asarray(tangent, dtype=float))
+        base = np.asarray(self.base_up, dtype=float)
+        projected = base - float(base @ t) * t
         if self._up is None or self._tangent is None:
-            up = np.asarray(self.base_up, dtype=float)
+            up = projected
+            if float(np.linalg.norm(up)) < 1e-6:  # the scope along base_up from the start
+                axis = np.zeros(3)
+                axis[int(np.argmin(np.abs(t)))] = 1.0
+                up = np.cross(t, axis)
         else:
-            up = _rotate_minimal(self._up, self._tangent, t)
-        up = up - float(up @ t) * t
-        if float(np.linalg.norm(up)) < 1e-6:  # the scope along base_up from the start
-            axis = np.zeros(3)
-            axis[int(np.argmin(np.abs(t)))] = 1.0
-            up = np.cross(t, axis)
+            carried = _rotate_minimal(self._up, self._tangent, t)
+            carried = carried - float(carried @ t) * t
+            if float(np.linalg.norm(projected)) >= self.degenerate * float(np.linalg.norm(base)):
+                up = projected if float(projected @ carried) >= 0.0 else -projected
+            else:
+                up = carried
         up = _unit(up)
         self._tangent, self._up = t, up
         return up

@@ -225,3 +225,12 @@ def test_the_mpc_never_inserts_faster_than_the_operator_asks(
     assert solved and all(
         o.insertion_m_s is not None and o.insertion_m_s <= cap_m_s + 1e-12 for o in solved
     )
+
+
+def test_the_sensors_noise_does_not_drift_the_roll() -> None:
+    rng = np.random.default_rng(0)
+    straight = np.outer(np.linspace(0.0, 0.1, 48), [1.0, 0.0, 0.0])  # along +x, up is -z
+    tracker = ProximalUp(np.array([0.0, 0.0, -1.0]))
+    for _ in range(3000):  # a minute at 50 Hz, 1 mm of noise on every point
+        up = tracker.update(proximal_tangent(straight + rng.normal(0.0, 1e-3, straight.shape)))
+    assert float(up @ np.array([0.0, 0.0, -1.0])) > math.cos(math.radians(5.0))
