@@ -312,8 +312,11 @@ class SimulatedOperator:
             self._last_steer = hat
         if distance is None:
             # No distance to judge by (the carina not in view yet): go on while guidance
-            # says Advance, else creep on, steering (the pharynx, perception unsure).
-            forward = p.advance_stick if seen.cue is Cue.ADVANCE else p.approach_stick
+            # says Advance, or while perception cannot judge (cue none: the pharynx) and
+            # one's own view shows the way — the supervisor holds the speed down then;
+            # carefully while guidance says Maintain.
+            by_eye = seen.cue in (None, Cue.NONE) and seen.own_misalignment_px is not None
+            forward = p.advance_stick if seen.cue is Cue.ADVANCE or by_eye else p.approach_stick
             return forward, hat, False, False
         error = distance - p.target_distance_m
         on_target = abs(error) <= p.target_tolerance_m and seen.cue is not Cue.ADVANCE

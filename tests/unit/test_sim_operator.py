@@ -134,12 +134,12 @@ def test_a_withdraw_cue_is_one_corrective_withdrawal_until_cleared() -> None:
     assert run.op.corrective_withdrawals == 2
 
 
-def test_without_a_distance_it_advances_on_advance_and_else_creeps() -> None:
+def test_without_a_distance_it_advances_on_advance_or_by_eye_and_is_careful_on_maintain() -> None:
     run = Run(reaction_time_s=0.0, advance_stick=0.8, approach_stick=0.3)
     assert run.hold(allowing(Phase.NAVIGATION, cue=Cue.ADVANCE), 0.1)[-1].axes[1] == 0.8
     assert run.hold(allowing(Phase.NAVIGATION, cue=Cue.MAINTAIN), 0.1)[-1].axes[1] == 0.3
     unsure = allowing(Phase.NAVIGATION, cue=Cue.NONE, own_misalignment_px=(0.0, 0.0))
-    assert run.hold(unsure, 0.1)[-1].axes[1] == 0.3
+    assert run.hold(unsure, 0.1)[-1].axes[1] == 0.8  # by its own view (the supervisor creeps)
 
 
 def test_it_steers_by_the_arrow_while_guidance_is_reliable_else_by_its_own_reading() -> None:
