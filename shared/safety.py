@@ -150,9 +150,9 @@ class InsertionJam:
     where the jam was found. A withdrawal restarts the window.
     """
 
-    window_m: float = 0.01
-    min_ratio: float = 0.4
-    release_m: float = 0.005
+    window_m: float
+    min_ratio: float
+    release_m: float
     jammed_at_m: float | None = None
     #: axis position and tip position where the current window started
     _axis0_m: float | None = None

@@ -107,7 +107,7 @@ def feed(jam: InsertionJam, axis_mm: list[float], tip_mm: list[float]) -> list[b
 
 
 def test_a_tip_that_follows_the_axis_is_no_jam() -> None:
-    jam = InsertionJam(window_m=0.01, min_ratio=0.4)
+    jam = InsertionJam(window_m=0.01, min_ratio=0.4, release_m=0.005)
     axis = [float(k) for k in range(60)]
     assert not any(feed(jam, axis, [0.95 * a for a in axis]))  # a little lost in a bend
 
@@ -124,6 +124,6 @@ def test_feeding_the_axis_while_the_tip_stays_is_a_jam_until_withdrawn() -> None
 
 
 def test_steering_sideways_counts_as_the_tip_moving() -> None:
-    jam = InsertionJam(window_m=0.01, min_ratio=0.4)
+    jam = InsertionJam(window_m=0.01, min_ratio=0.4, release_m=0.005)
     assert not jam.update(0.0, (0.0, 0.0, 0.0))
     assert not jam.update(0.010, (0.002, 0.005, 0.0))  # 5.4 mm of 10: moving
