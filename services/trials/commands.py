@@ -24,6 +24,7 @@ def _experiment(args: argparse.Namespace) -> int:
         perception_backend=args.backend,
         paper=args.protocol == "paper",
         resume=args.resume,
+        report_only=args.report,
     )
 
 
@@ -64,6 +65,11 @@ def add_commands(
         "--resume",
         action="store_true",
         help="go on with the trials already in --out (trials.jsonl): run only the rest",
+    )
+    experiment.add_argument(
+        "--report",
+        action="store_true",
+        help="run nothing: the summary and report of the trials already in --out",
     )
     experiment.add_argument("--json", action="store_true", help="one JSON object on stdout")
     experiment.set_defaults(handler=_experiment)

@@ -234,6 +234,7 @@ def main(
     perception_backend: str | None,
     paper: bool = False,
     resume: bool = False,
+    report_only: bool = False,
 ) -> int:
     from bris.services.sim.airway import AirwaySpecError, load_spec
     from bris.services.trials.report import write_report
@@ -263,7 +264,7 @@ def main(
     results_path = None if out_dir is None else out_dir / RESULTS_FILE
     if results_path is not None:
         results_path.parent.mkdir(parents=True, exist_ok=True)
-        if results_path.exists() and not resume:
+        if results_path.exists() and not (resume or report_only):
             print(
                 f"bris experiment: {results_path} exists: --resume to go on with it, or "
                 "another --out",
@@ -275,7 +276,15 @@ def main(
         f"baseline, {protocol.unguided} unguided per airway) on {', '.join(protocol.airways)}",
         file=sys.stderr,
     )
-    results, errors = run_trials(specs, jobs or os.cpu_count() or 1, results_path)
+    if report_only:
+        if results_path is None:
+            print("bris experiment: --report needs --out (the run's folder)", file=sys.stderr)
+            return 2
+        known = load_results(results_path)
+        results = [known[spec_key(s)] for s in specs if spec_key(s) in known]
+        errors: list[str] = []
+    else:
+        results, errors = run_trials(specs, jobs or os.cpu_count() or 1, results_path)
     summary = summarise(results)
     summary["planned_trials"] = len(specs)
     summary["errors"] = errors

@@ -164,3 +164,25 @@ def test_the_protocol_interleaves_so_a_partial_run_covers_every_comparison() -> 
         (a, c) for a in ("standard", "constrained") for c in ("guided", "baseline", "unguided")
     }
     assert first[0].condition == "guided" and first[1].seed == first[0].seed  # its repeat
+
+
+def test_report_only_summarises_what_is_on_disk_and_runs_nothing(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    done = [result("guided", 0), result("baseline", 0)]
+    (tmp_path / RESULTS_FILE).write_text("".join(json.dumps(r.to_json()) + "\n" for r in done))
+    code = main(
+        airways=["standard"],
+        trials=3,
+        seed=0,
+        baseline=1,
+        unguided=1,
+        jobs=1,
+        out_dir=tmp_path,
+        as_json=True,
+        perception_backend=None,
+        report_only=True,
+    )
+    summary = json.loads(capsys.readouterr().out)
+    assert code == 0 and summary["trials"] == 1 and summary["planned_trials"] == 5
+    assert "Incomplete: 2 of the 5 planned" in (tmp_path / "report.md").read_text()
