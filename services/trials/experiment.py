@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from bris.services.trials.metrics import TrialResult
-from bris.services.trials.trial import Condition, TrialSpec
+from bris.services.trials.trial import CONDITIONS, Condition, TrialSpec
 
 #: The paper's figures (Sec. "Results"), set beside ours in the report.
 PAPER = {
@@ -216,6 +216,12 @@ def summarise(results: Sequence[TrialResult]) -> dict[str, Any]:
         "time_to_intubate_s": _mean(r.time_to_intubate_s for r in guided),
         "zone3_entries": sum(r.zone3_entries for r in guided),
         "by_airway": by_airway,
+        # every condition's own outcome (the paper's figures are the guided trials')
+        "success_by_condition": {
+            c: sum(r.success for r in mine) / len(mine)
+            for c in CONDITIONS
+            if (mine := [r for r in results if r.condition == c])
+        },
         "baseline_trials": len(base_pairs),
         "ablation_trials": len(ablation_pairs),
     }

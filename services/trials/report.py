@@ -87,6 +87,17 @@ def write_report(
             f"{_fmt(row['depth_mae_mm'], '{:.1f}')} | {_fmt(row['time_to_intubate_s'], '{:.0f}')} |"
         )
     failures = [r for r in results if r.condition == "guided" and not r.success]
+    by_condition = summary.get("success_by_condition", {})
+    conditions = (
+        [
+            "Success by condition: "
+            + ", ".join(f"{c} {_fmt(v, '{:.0%}')}" for c, v in by_condition.items())
+            + ".",
+            "",
+        ]
+        if by_condition
+        else []
+    )
     planned = summary.get("planned_trials")
     done = summary["trials"] + summary["baseline_trials"] + summary["ablation_trials"]
     missing = (
@@ -114,6 +125,7 @@ def write_report(
             "",
             *per_airway,
             "",
+            *conditions,
             *(f"![{p}]({p})" for p in pictures),
             "",
             "## Guided trials that failed",

@@ -155,6 +155,7 @@ def test_the_report_says_when_trials_are_missing_or_raised(tmp_path: Path) -> No
     summary = summarise(results) | {"planned_trials": 5, "errors": ["standard seed 3: boom"]}
     text = write_report(tmp_path, summary, results, PAPER).read_text()
     assert "Incomplete: 2 of the 5 planned trials" in text
+    assert summary["success_by_condition"] == {"guided": 1.0}
     assert "## Trials that raised" in text and "seed 3: boom" in text
 
 
