@@ -46,6 +46,8 @@ from typing import IO, Any
 
 import pytest
 
+from tests.env_file import read_env_file
+
 pytestmark = pytest.mark.system
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -256,20 +258,10 @@ def _remove_namespaces(tag: str) -> None:
     _ip("link", "del", f"bc{tag}")  # only if it never moved into its namespace
 
 
-def _env_file(path: Path) -> dict[str, str]:
-    """NAME=VALUE lines of a compose env file (no quoting, # comments)."""
-    pairs = {}
-    for line in path.read_text(encoding="utf-8").splitlines():
-        if line.strip() and not line.lstrip().startswith("#"):
-            name, _, value = line.partition("=")
-            pairs[name.strip()] = value.strip()
-    return pairs
-
-
 def _router_env() -> dict[str, str]:
     """deploy/config/router.env; BRIS_TWO_HOST_ROUTER_RUNTIME replaces its ZENOH_RUNTIME
     (empty: Zenoh's default threads) to compare a router without the fix."""
-    env = _env_file(ROUTER_ENV)
+    env = read_env_file(ROUTER_ENV)
     runtime = os.environ.get("BRIS_TWO_HOST_ROUTER_RUNTIME")
     if runtime is not None:
         env["ZENOH_RUNTIME"] = runtime or "()"  # Zenoh rejects an empty value

@@ -20,6 +20,7 @@ import pytest
 import yaml
 
 from bris.services.registry import SERVICES
+from tests.env_file import read_env_file
 
 ROOT = Path(__file__).resolve().parents[2]
 SCHEMA = ROOT / "deploy" / "compose-spec" / "compose-spec.json"
@@ -168,7 +169,7 @@ def test_two_host_containers_carry_their_own_identity_and_tls_client_config() ->
         client = mounts.get(CLIENT_CONFIG_MOUNT, "")
         expected = "jetson-client" if "jetson" in profiles else "client"
         assert client.startswith("./deploy/zenoh/") and expected in client, (name, client)
-        env = _env_file(ROOT / service["env_file"])
+        env = read_env_file(ROOT / service["env_file"])
         assert env.get("BRIS__ZENOH__CONFIG_FILE") == CLIENT_CONFIG_MOUNT, name
         # The mounted client config is the single source of mode, endpoints and TLS: a
         # BRIS__ZENOH__* beside it would silently win over the file.
@@ -220,15 +221,6 @@ def test_dependencies_and_named_volumes_resolve_within_each_profile() -> None:
             assert "ports" not in service, f"{name}: ports mean nothing with host networking"
 
 
-def _env_file(path: Path) -> dict[str, str]:
-    pairs = {}
-    for line in path.read_text(encoding="utf-8").splitlines():
-        if line.strip() and not line.lstrip().startswith("#"):
-            name, _, value = line.partition("=")
-            pairs[name.strip()] = value.strip()
-    return pairs
-
-
 def _interpolate(text: str) -> str:
     """Compose's ``${NAME:-default}`` with nothing set: the default."""
     return re.sub(r"\$\{\w+(?::-([^}]*))?\}", lambda m: m.group(1) or "", text)
@@ -252,7 +244,7 @@ def test_every_container_command_is_a_valid_configuration_of_its_service() -> No
             source = _mounts(service).get(inside)
             assert source is not None, f"{name}: --config {inside} is not mounted"
             config_file = ROOT / source
-        environ = _env_file(ROOT / service["env_file"])
+        environ = read_env_file(ROOT / service["env_file"])
         try:
             load_config(
                 definition(bris).config_type,

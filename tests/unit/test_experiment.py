@@ -134,20 +134,25 @@ def test_a_cut_off_last_line_is_ignored(tmp_path: Path) -> None:
     assert list(load_results(path)) == [("standard", 1, "guided")]
 
 
-def test_an_existing_results_file_needs_resume(tmp_path: Path) -> None:
-    (tmp_path / RESULTS_FILE).write_text("")
-    code = main(
+def run_main(out_dir: Path, trials: int, report_only: bool = False) -> int:
+    """``bris experiment --airway standard --trials N --baseline 1 --unguided 1 --out D``."""
+    return main(
         airways=["standard"],
-        trials=1,
+        trials=trials,
         seed=0,
-        baseline=0,
-        unguided=0,
+        baseline=1,
+        unguided=1,
         jobs=1,
-        out_dir=tmp_path,
+        out_dir=out_dir,
         as_json=True,
         perception_backend=None,
+        report_only=report_only,
     )
-    assert code == 2
+
+
+def test_an_existing_results_file_needs_resume(tmp_path: Path) -> None:
+    (tmp_path / RESULTS_FILE).write_text("")
+    assert run_main(tmp_path, trials=1) == 2
 
 
 def test_the_report_says_when_trials_are_missing_or_raised(tmp_path: Path) -> None:
@@ -172,18 +177,7 @@ def test_report_only_summarises_what_is_on_disk_and_runs_nothing(
 ) -> None:
     done = [result("guided", 0), result("baseline", 0)]
     (tmp_path / RESULTS_FILE).write_text("".join(json.dumps(r.to_json()) + "\n" for r in done))
-    code = main(
-        airways=["standard"],
-        trials=3,
-        seed=0,
-        baseline=1,
-        unguided=1,
-        jobs=1,
-        out_dir=tmp_path,
-        as_json=True,
-        perception_backend=None,
-        report_only=True,
-    )
+    code = run_main(tmp_path, trials=3, report_only=True)
     summary = json.loads(capsys.readouterr().out)
     assert code == 0 and summary["trials"] == 1 and summary["planned_trials"] == 5
     assert "Incomplete: 2 of the 5 planned" in (tmp_path / "report.md").read_text()
