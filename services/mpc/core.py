@@ -41,10 +41,12 @@ from bris.services.mpc.problem import Lumen, LumenStages, MpcConfig, Reference, 
 from bris.services.mpc.reference import (
     CAMERA_FRAME,
     RIG_FRAME,
+    FrameBackbone,
     ProximalUp,
     ReferenceTracker,
     camera_rotation,
     proximal_tangent,
+    smooth_backbone,
 )
 from bris.services.mpc.rti import RtiResult, RtiSolver
 
@@ -64,6 +66,12 @@ class ControllerConfig(BaseModel):
     camera_base_up: tuple[float, float, float] = Field(
         default=(0.0, 0.0, -1.0),
         description="image-up at the proximal end of the sensed segment, rig frame",
+    )
+    frame_fit_degree: int = Field(
+        default=8, ge=0, le=40, description="camera frame: polynomial along the backbone"
+    )
+    frame_average_gain: float = Field(
+        default=0.2, gt=0.0, le=1.0, description="camera frame: backbone average, per sample"
     )
 
 
@@ -133,6 +141,9 @@ class MpcCore:
         #: the camera's image-up at the sensed segment's proximal end, followed sample by
         #: sample (see :mod:`.reference`)
         self.proximal_up = ProximalUp(np.array(self.config.camera_base_up, dtype=float))
+        #: the smoothed backbone the camera frame is estimated from (the model gets raw ones)
+        self._frame = FrameBackbone(self.config.frame_fit_degree, self.config.frame_average_gain)
+        self._frame_backbone: np.ndarray | None = None
         if self.model is not None:
             self._numpy_model = NumpyModel(self.model.mlp)
             self._solver = RtiSolver(self._numpy_model, mpc)
@@ -142,8 +153,10 @@ class MpcCore:
         points = np.asarray(points_m, dtype=float)
         self._history.append(points)
         self._backbone = _Stamped(points, recv_ns)
+        frame = self._frame.update(points)
         with contextlib.suppress(ValueError):  # a backbone of coincident points: no tangent
-            self.proximal_up.update(proximal_tangent(points))
+            self.proximal_up.update(proximal_tangent(frame))
+            self._frame_backbone = frame
 
     def on_tip(self, position_m: np.ndarray, velocity_m_s: np.ndarray, recv_ns: int) -> None:
         self._tip = _Stamped(np.concatenate([position_m, velocity_m_s]).astype(float), recv_ns)
@@ -210,10 +223,11 @@ class MpcCore:
         assert reference.velocity_m_s is not None
         v = np.asarray(reference.velocity_m_s, dtype=float)
         if reference.frame_id == CAMERA_FRAME:
-            up = self.proximal_up.up
-            if up is None:  # a backbone given directly (experiments), never through on_backbone
-                up = self.proximal_up.update(proximal_tangent(backbone_m))
-            v = camera_rotation(backbone_m, up) @ v
+            up, frame = self.proximal_up.up, self._frame_backbone
+            if up is None or frame is None:  # a backbone given directly, not through on_backbone
+                frame = smooth_backbone(backbone_m, self.config.frame_fit_degree)
+                up = self.proximal_up.update(proximal_tangent(frame))
+            v = camera_rotation(frame, up) @ v
         return self._tracker.velocity(v, x0[:3])
 
     def lumen_for(self, x0: np.ndarray) -> LumenStages | None:

@@ -14,7 +14,14 @@ orientation, estimated from the shape sensor's backbone:
   projecting ``base_up`` degenerates and then flips the image 180° (found in the last 4–5 cm
   before the carina of both built-in airways). :class:`ProximalUp` therefore projects
   ``base_up`` once, at the start, and from then on carries the proximal up over time by the
-  minimal rotation between successive proximal tangents.
+  minimal rotation between successive proximal tangents;
+- the sensor's noise (0.5 mm a point, 2 mm apart) turns each interval's direction by about
+  0.3 rad, and parallel transport over 47 noisy intervals accumulates a random roll (median
+  34°, 90th percentile 88° in a recorded trial: the MPC then pulled the wrong tendon).
+  :class:`FrameBackbone` therefore estimates the frame from a smoothed backbone: a short
+  exponential average over samples, then a low-order polynomial along the fibre (median 9°,
+  the interquartile range within ±10° while navigating). The learned model's history keeps
+  the raw samples it was trained on.
 
 A velocity reference is integrated into a position anchor (``p* += v dt`` each period), so
 a centred hat (v = 0) holds the tip where the operator left it, against disturbances; the
@@ -25,6 +32,7 @@ holds ``p`` over the horizon with zero velocity.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -54,6 +62,50 @@ def _rotate_minimal(v: np.ndarray, from_t: np.ndarray, to_t: np.ndarray) -> np.n
     cos = float(from_t @ to_t)
     out: np.ndarray = v * cos + np.cross(k, v) * sin + k * float(k @ v) * (1.0 - cos)
     return out
+
+
+def smooth_backbone(backbone_m: np.ndarray, degree: int) -> np.ndarray:
+    """The least-squares polynomial of ``degree`` (Legendre basis) through the points along
+    the fibre, each coordinate against the sample index (the sensor's points are evenly
+    spaced in arc length). ``degree`` 0 … n−1; ≥ n−1 gives the points back."""
+    pts = np.asarray(backbone_m, dtype=float)
+    if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < 2:
+        raise ValueError("a backbone is an (n, 3) array of at least 2 points")
+    if degree < 0:
+        raise ValueError("the polynomial degree is 0 or more")
+    if degree >= len(pts) - 1:
+        return pts.copy()
+    out: np.ndarray = _fit_projection(len(pts), degree) @ pts
+    return out
+
+
+@functools.lru_cache(maxsize=8)
+def _fit_projection(points: int, degree: int) -> np.ndarray:
+    """The (points × points) matrix taking samples to their least-squares polynomial."""
+    basis = np.polynomial.legendre.legvander(np.linspace(-1.0, 1.0, points), degree)
+    out: np.ndarray = basis @ np.linalg.pinv(basis)
+    return out
+
+
+@dataclass
+class FrameBackbone:
+    """The backbone the camera frame is estimated from: each sample averaged into the last
+    (gain ``gain`` per sample, 1 = no averaging), then fitted by :func:`smooth_backbone`."""
+
+    degree: int
+    gain: float
+    _average: np.ndarray | None = None
+
+    def reset(self) -> None:
+        self._average = None
+
+    def update(self, backbone_m: np.ndarray) -> np.ndarray:
+        pts = np.asarray(backbone_m, dtype=float)
+        if self._average is None or self._average.shape != pts.shape:
+            self._average = pts.copy()
+        else:
+            self._average = self._average + self.gain * (pts - self._average)
+        return smooth_backbone(self._average, self.degree)
 
 
 def proximal_tangent(backbone_m: np.ndarray, span: int = 8) -> np.ndarray:

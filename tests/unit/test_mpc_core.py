@@ -22,6 +22,7 @@ from bris.services.mpc.reference import (
     ReferenceTracker,
     camera_rotation,
     proximal_tangent,
+    smooth_backbone,
 )
 from bris.services.synthetic.core import backbone_points, tip_state
 
@@ -234,3 +235,60 @@ def test_the_sensors_noise_does_not_drift_the_roll() -> None:
     for _ in range(3000):  # a minute at 50 Hz, 1 mm of noise on every point
         up = tracker.update(proximal_tangent(straight + rng.normal(0.0, 1e-3, straight.shape)))
     assert float(up @ np.array([0.0, 0.0, -1.0])) > math.cos(math.radians(5.0))
+
+
+def _bent_scope(bend_deg: float, points: int = 48) -> np.ndarray:
+    """A 10 cm scope along +x whose distal 4 cm bend by ``bend_deg`` toward -z and then
+    sideways toward +y (out of the first bend's plane: the roll matters)."""
+    s = np.linspace(0.0, 0.1, points)
+    out = np.zeros((points, 3))
+    heading = np.array([1.0, 0.0, 0.0])
+    rate = np.radians(bend_deg) / 0.04
+    ds = s[1] - s[0]
+    for k in range(1, points):
+        if s[k] > 0.06:
+            axis = np.array([0.0, 1.0, 0.0]) if s[k] < 0.08 else np.array([0.0, 0.0, 1.0])
+            angle = rate * ds
+            heading = (
+                heading * math.cos(angle)
+                + np.cross(axis, heading) * math.sin(angle)
+                + axis * float(axis @ heading) * (1.0 - math.cos(angle))
+            )
+        out[k] = out[k - 1] + heading * ds
+    return out
+
+
+def _roll_error_deg(rot: np.ndarray, truth: np.ndarray) -> float:
+    """The angle between two estimates' image-down axes (their forward axes agree)."""
+    return math.degrees(math.acos(max(-1.0, min(1.0, float(rot[:, 1] @ truth[:, 1])))))
+
+
+def test_the_camera_frame_is_estimated_from_a_smoothed_backbone() -> None:
+    """The sensor's 0.5 mm noise, transported raw, rolls the frame by tens of degrees; the
+    core's smoothed backbone keeps it within a few."""
+    rng = np.random.default_rng(1)
+    scope = _bent_scope(60.0)
+    base_up = np.array([0.0, 0.0, -1.0])
+    truth = camera_rotation(scope, base_up)
+    raw_errors, core_errors = [], []
+    core = MpcCore(ControllerConfig(), _model())
+    ref = TipReferenceInput("velocity", None, np.array([0.0, 1.0, 0.0]), "fob_camera")
+    for _ in range(200):
+        noisy = scope + rng.normal(0.0, 5e-4, scope.shape)
+        raw_errors.append(_roll_error_deg(camera_rotation(noisy, base_up), truth))
+        core.on_backbone(noisy, 0)
+        v_rig = core.reference(ref, np.zeros(6), noisy).velocity_m_s[0]
+        core_errors.append(math.degrees(math.acos(float(np.clip(v_rig @ truth[:, 1], -1, 1)))))
+    assert np.percentile(raw_errors, 90) > 20.0  # why the smoothing is there
+    assert np.percentile(core_errors[20:], 90) < 6.0
+
+
+def test_smooth_backbone_keeps_a_polynomial_and_refuses_bad_input() -> None:
+    s = np.linspace(0.0, 1.0, 48)
+    cubic = np.stack([s, s**2, s**3], axis=1)
+    np.testing.assert_allclose(smooth_backbone(cubic, 3), cubic, atol=1e-12)
+    np.testing.assert_allclose(smooth_backbone(cubic, 60), cubic)
+    with pytest.raises(ValueError, match="degree"):
+        smooth_backbone(cubic, -1)
+    with pytest.raises(ValueError, match="backbone"):
+        smooth_backbone(cubic[:, :2], 3)
