@@ -4,6 +4,10 @@ The launcher holds its own Zenoh peer session, listening on a loopback port; eve
 connects to it (and, by Zenoh's gossip, to each other). The launcher watches liveliness,
 so callers wait for services to be up instead of sleeping. Used by ``bris demo``, the
 benchmarks and the service-level tests.
+
+``new_process_group``: each child gets a process group of its own, so a Ctrl-C at the
+terminal (SIGINT to the foreground group) reaches only the launching process, which then
+stops the children itself, in its own order (``bris demo``: publishers before the recorder).
 """
 
 from __future__ import annotations
@@ -17,7 +21,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from types import TracebackType
 
@@ -51,8 +55,10 @@ class Launcher:
         port: int | None = None,
         log_dir: Path | None = None,
         source: str = "launcher",
+        new_process_group: bool = False,
     ) -> None:
         self.rig = rig
+        self.new_process_group = new_process_group
         self.port = port or free_tcp_port()
         self.endpoint = f"tcp/{LOOPBACK}:{self.port}"
         self.log_dir = log_dir
@@ -101,6 +107,7 @@ class Launcher:
             stdout=subprocess.DEVNULL,
             stderr=stderr,  # type: ignore[arg-type]
             env={**os.environ, **(env or {})},
+            process_group=self._process_group,
         )
         self.processes[name] = process
         log.info("started %s (pid %d)", name, process.pid)
@@ -123,6 +130,7 @@ class Launcher:
             stdin=subprocess.PIPE,
             stdout=subprocess.PIPE,
             stderr=stderr,  # type: ignore[arg-type]
+            process_group=self._process_group,
         )
         self.processes[name] = process
         assert process.stdout is not None
@@ -142,11 +150,24 @@ class Launcher:
         log.info("device %s on %s (pid %d)", name, port, process.pid)
         return port
 
-    def wait_alive(self, services: Iterable[str], timeout_s: float = 20.0) -> None:
+    @property
+    def _process_group(self) -> int | None:
+        return 0 if self.new_process_group else None
+
+    def wait_alive(
+        self,
+        services: Iterable[str],
+        timeout_s: float = 20.0,
+        poll: Callable[[], None] | None = None,
+    ) -> None:
+        """Until every one of ``services`` is alive. ``poll`` is called every 0.2 s while
+        waiting and may raise to give up (``bris demo``: an interrupt)."""
         wanted = set(services)
         deadline = time.monotonic() + timeout_s
         with self._alive_changed:
             while not wanted <= self._alive:
+                if poll is not None:
+                    poll()
                 self._raise_if_exited(wanted - self._alive)
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:

@@ -1,8 +1,11 @@
-"""Small pure safety primitives: a latched e-stop, a per-stream freshness tracker, service
-presence, and an insertion-jam detector.
+"""Small pure safety primitives: a latched e-stop, a command deadline, a per-stream
+freshness tracker, service presence, and an insertion-jam detector.
 
-Shared by the supervisor and, later, the drivers. No bus, no clock, no threads: times are
-nanoseconds passed in (monotonic for receive times and deadlines, wall clock for stamps).
+Shared by the supervisor and the three actuator drivers (tendon, linear, arm): each driver
+keeps its own :class:`EStopLatch` (it hears the e-stop directly, DESIGN "Safety
+architecture") and its own :class:`CommandDeadline` per device (a stale approved command →
+that device's safe state). No bus, no clock, no threads: times are nanoseconds passed in
+(monotonic for receive times and deadlines, wall clock for stamps).
 """
 
 from __future__ import annotations
@@ -14,16 +17,26 @@ from dataclasses import dataclass, field
 
 @dataclass
 class EStopLatch:
-    """Engaged by any ``engage``; released only by an explicit ``reset`` (never by time)."""
+    """Engaged by any ``engage``; released only by an explicit ``reset`` (never by time).
+
+    Who may reset is the caller's policy (the supervisor checks ``header.source``); the
+    latch itself only holds the state. ``restate_reason``: a repeated engage replaces the
+    reason and operator (the linear and arm drivers report the latest e-stop's reason in
+    their fault); by default a repeat keeps the first (the supervisor).
+    """
 
     latched: bool = False
     reason: str = ""
     operator: str = ""
     engagements: int = 0
+    restate_reason: bool = False
 
     def engage(self, reason: str, operator: str) -> bool:
-        """Latch; True when this changed the state (a repeat keeps the first reason)."""
+        """Latch; True when this changed the state (a repeat keeps the first reason unless
+        ``restate_reason``)."""
         if self.latched:
+            if self.restate_reason:
+                self.reason, self.operator = reason, operator
             return False
         self.latched, self.reason, self.operator = True, reason, operator
         self.engagements += 1
@@ -39,6 +52,61 @@ class EStopLatch:
     def apply(self, engaged: bool, reason: str, operator: str) -> bool:
         """An EStop message: engaged=True latches, engaged=False asks for the reset."""
         return self.engage(reason, operator) if engaged else self.reset(operator)
+
+
+@dataclass
+class CommandDeadline:
+    """How long an approved command holds: ``deadline_ns`` from its receipt, no longer.
+
+    Drivers trust nobody (DESIGN "Safety architecture"): no fresh approved command within
+    the deadline → the device's safe state. A command exactly ``deadline_ns`` old still
+    holds; one a nanosecond older is stale. ``lapsed`` says that a command in force went
+    stale (the ``command_deadline`` fault) and stays set until the next :meth:`start` or an
+    explicit :meth:`clear_lapse` (another kind of command, e.g. a waypoint).
+    """
+
+    deadline_ns: int
+    received_ns: int | None = None
+    lapsed: bool = False
+
+    def __post_init__(self) -> None:
+        if self.deadline_ns <= 0:
+            raise ValueError("the command deadline must be positive")
+
+    @property
+    def holding(self) -> bool:
+        """A command is in force (received and neither cancelled nor expired)."""
+        return self.received_ns is not None
+
+    def start(self, recv_ns: int) -> None:
+        """A command received at ``recv_ns`` holds from then on."""
+        self.received_ns = recv_ns
+        self.lapsed = False
+
+    def cancel(self) -> None:
+        """No command in force any more (stopped, pre-empted, e-stop, link loss); a lapse
+        already reported stays reported."""
+        self.received_ns = None
+
+    def clear_lapse(self) -> None:
+        self.lapsed = False
+
+    def age_ns(self, now_ns: int) -> int | None:
+        return None if self.received_ns is None else now_ns - self.received_ns
+
+    def fresh(self, now_ns: int) -> bool:
+        """A command holds and is at most ``deadline_ns`` old."""
+        age = self.age_ns(now_ns)
+        return age is not None and age <= self.deadline_ns
+
+    def expire(self, now_ns: int) -> bool:
+        """True when a command in force has gone stale: it is cancelled and ``lapsed`` set.
+        Nothing in force, or still fresh: False."""
+        if self.received_ns is None or self.fresh(now_ns):
+            return False
+        self.received_ns = None
+        self.lapsed = True
+        return True
 
 
 class Arrival:

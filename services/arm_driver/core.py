@@ -36,6 +36,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from bris.schemas.messages import ArmMode, ArmVelocityCommand, ArmWaypointGoal, Severity
 from bris.services.arm_driver.backend import IDENTITY_XYZW, ArmReading, Pose
+from bris.shared.safety import CommandDeadline, EStopLatch
 
 COMPONENT = "arm-driver"
 Vec3 = tuple[float, float, float]
@@ -184,20 +185,23 @@ class ArmCore:
                 raise ValueError(f"waypoint {name!r} lies outside the workspace box")
         self.limits = limits
         self.waypoints = dict(waypoints)
-        self._deadline_ns = round(command_deadline_s * 1e9)
+        #: The velocity command's freshness (a waypoint carries its own end: no deadline).
+        self.deadline = CommandDeadline(round(command_deadline_s * 1e9))
         self._tolerance_m = arrive_tolerance_m
         self.mode = ArmMode.IDLE
         self.connected = False
-        self.estop_latched = False
-        self._estop_reason = ""
+        #: A repeated engage names its own reason in the fault (as the linear driver's does).
+        self.latch = EStopLatch(restate_reason=True)
         self.reading: ArmReading | None = None
         self.target: str | None = None  # the waypoint being moved to
         self._requested: tuple[np.ndarray, np.ndarray] | None = None  # clamped for speed only
         self._sent: SetVelocity | None = None
-        self._last_command_ns: int | None = None
-        self._deadline_hit = False
         self._workspace_limited = False
         self._refused: str | None = None
+
+    @property
+    def estop_latched(self) -> bool:
+        return self.latch.latched
 
     # ---------------------------------------------------------------- link
 
@@ -217,19 +221,21 @@ class ArmCore:
 
     # ---------------------------------------------------------------- inputs
 
-    def estop(self, engaged: bool, reason: str) -> list[Action]:
+    def estop(self, engaged: bool, reason: str, operator: str = "") -> list[Action]:
+        """An EStop message. The reset takes effect at once and moves nothing by itself (the
+        arm's controller holds no e-stop latch of ours to confirm)."""
         if engaged:
-            self.estop_latched, self._estop_reason = True, reason
+            self.latch.engage(reason, operator)
             self._drop_motion()
             if self.mode is not ArmMode.FAULT:
                 self.mode = ArmMode.IDLE
             return [Stop()] if self.connected else []
-        self.estop_latched = False
-        self._refused = None
+        self.latch.reset(operator)
+        self._refused = None  # even when nothing was latched: the refusal is old news
         return []
 
     def _refusal(self) -> str | None:
-        if self.estop_latched:
+        if self.latch.latched:
             return "e-stop latched"
         if not self.connected or self.reading is None:
             return "arm not connected"
@@ -250,8 +256,7 @@ class ArmCore:
             np.asarray(command.angular_velocity_rad_s, float), self.limits.max_angular_speed_rad_s
         )
         self._requested = (v, w)
-        self._last_command_ns = now_ns
-        self._deadline_hit = False
+        self.deadline.start(now_ns)
         self._refused = None
         self.target = None
         self.mode = ArmMode.VELOCITY
@@ -285,7 +290,7 @@ class ArmCore:
             return self._refuse(refusal)
         speed = min(goal.max_speed_m_s or self.limits.max_speed_m_s, self.limits.max_speed_m_s)
         self._requested, self._sent = None, None
-        self._deadline_hit = False
+        self.deadline.clear_lapse()
         self._refused = None
         self.target = goal.waypoint
         self.mode = ArmMode.WAYPOINT
@@ -303,9 +308,8 @@ class ArmCore:
         if self.mode is ArmMode.FAULT:
             self.mode = ArmMode.IDLE  # the error cleared; nothing resumes by itself
         if self.mode is ArmMode.VELOCITY:
-            assert self._last_command_ns is not None
-            if now_ns - self._last_command_ns > self._deadline_ns:
-                self._deadline_hit = True
+            assert self.deadline.received_ns is not None
+            if self.deadline.expire(now_ns):
                 self._drop_motion()
                 self.mode = ArmMode.IDLE
                 return [SetVelocity(ZERO, ZERO)]
@@ -351,9 +355,9 @@ class ArmCore:
             add(FaultCode.DISCONNECTED, Severity.ERROR, "the arm is not connected")
         elif self.reading is not None and self.reading.error is not None:
             add(FaultCode.CONTROLLER_ERROR, Severity.ERROR, self.reading.error.message)
-        if self.estop_latched:
-            add(FaultCode.ESTOP_LATCHED, Severity.CRITICAL, f"e-stop: {self._estop_reason}")
-        if self._deadline_hit:
+        if self.latch.latched:
+            add(FaultCode.ESTOP_LATCHED, Severity.CRITICAL, f"e-stop: {self.latch.reason}")
+        if self.deadline.lapsed:
             add(
                 FaultCode.COMMAND_DEADLINE,
                 Severity.WARNING,

@@ -61,6 +61,7 @@ from bris.schemas.messages import (
     Severity,
     Verdict,
 )
+from bris.shared.safety import CommandDeadline, EStopLatch
 from bris.shared.wire import stepper as p
 
 #: Board axis index → the axis on the bus (protocol § 1: 0 = FOB insertion, 1 = ET advance).
@@ -228,12 +229,12 @@ class _Axis:
     speed_cap_um_s: int
     accel_um_s2: int
     homing_um_s: int
+    #: the velocity command's freshness: held only while ``activity`` is VELOCITY.
+    command: CommandDeadline
     activity: Activity = Activity.IDLE
     #: the velocity in force (clamped to the cap), renewed while fresh.
     velocity_um_s: int = 0
-    command_ns: int | None = None
     status: p.AxisStatus | None = None
-    deadline: str | None = None
     refused: str | None = None
 
     @property
@@ -243,7 +244,7 @@ class _Axis:
     def drop_command(self) -> None:
         self.activity = Activity.IDLE
         self.velocity_um_s = 0
-        self.command_ns = None
+        self.command.cancel()
 
 
 @dataclass
@@ -273,8 +274,8 @@ class LinearCore:
             raise ValueError(f"no settings for {sorted(missing)}")
         self._axes = [self._make_axis(i, name, None) for i, name in enumerate(AXES)]
         self.connected = False
-        self.estop_latched = False
-        self.estop_reason = ""
+        #: A repeated engage names its own reason in the fault (as the arm driver's does).
+        self.latch = EStopLatch(restate_reason=True)
         self._estop_confirmed = False
         self._estop_resend = False
         self._reset_pending = False
@@ -292,9 +293,18 @@ class LinearCore:
             speed = min(speed, info.max_speed_um_s)
             accel = min(accel, info.max_accel_um_s2)
             homing = min(homing, info.max_speed_um_s)
-        return _Axis(index, name, s, speed, accel, homing)
+        deadline = CommandDeadline(round(self.settings.command_deadline_s * 1e9))
+        return _Axis(index, name, s, speed, accel, homing, deadline)
 
     # ------------------------------------------------------------------ views
+
+    @property
+    def estop_latched(self) -> bool:
+        return self.latch.latched
+
+    @property
+    def estop_reason(self) -> str:
+        return self.latch.reason
 
     def axis(self, name: AxisId) -> _Axis:
         return self._axes[AXES.index(name)]
@@ -363,11 +373,13 @@ class LinearCore:
                     f"{a.name.value}: {which} limit switch active outside homing",
                 )
             )
-        if a.deadline is not None:
+        if a.command.lapsed:
+            message = (
+                f"{a.name.value}: no approved velocity command for "
+                f"{a.command.deadline_ns / 1e6:.0f} ms: stopped"
+            )
             out.append(
-                FaultCondition(
-                    a.component, FaultCode.COMMAND_DEADLINE, Severity.WARNING, a.deadline
-                )
+                FaultCondition(a.component, FaultCode.COMMAND_DEADLINE, Severity.WARNING, message)
             )
         if a.refused is not None:
             out.append(
@@ -430,11 +442,15 @@ class LinearCore:
 
     # ------------------------------------------------------------------ inputs
 
-    def estop(self, engaged: bool, reason: str, now_ns: int) -> list[p.Request]:
-        """An ``EStop`` from the bus: latch (ESTOP now) or ask for a reset (RESET)."""
+    def estop(self, engaged: bool, reason: str, now_ns: int, operator: str = "") -> list[p.Request]:
+        """An ``EStop`` from the bus: latch (ESTOP now) or ask for a reset (RESET).
+
+        Unlike the tendon and arm drivers, a reset takes effect only once the board has
+        acknowledged its RESET (:meth:`reply`): the board holds an e-stop latch of its own,
+        and the driver's must not read released while the board's is not.
+        """
         if engaged:
-            self.estop_latched = True
-            self.estop_reason = reason or "e-stop"
+            self.latch.engage(reason or "e-stop", operator)
             self._reset_pending = False
             for a in self._axes:
                 a.drop_command()
@@ -442,7 +458,7 @@ class LinearCore:
                 return []
             self._last_estop_ns = now_ns
             return [p.Estop()]
-        if not self.estop_latched or not self.connected:
+        if not self.latch.latched or not self.connected:
             return []  # nothing to reset, or the board cannot confirm it: the latch holds
         self._reset_pending = True
         return [p.Reset()]
@@ -455,7 +471,7 @@ class LinearCore:
             a.refused = f"{command.mode.value} refused: {decision.reason}"
         else:
             a.refused = None
-            a.deadline = None
+            a.command.clear_lapse()
         return decision
 
     def _decide(self, a: _Axis, command: LinearAxisCommand, now_ns: int) -> Decision:
@@ -467,7 +483,7 @@ class LinearCore:
         if command.mode is AxisMode.STOP:
             a.drop_command()
             return Decision(Verdict.APPROVED, "stop", (p.Stop(a.index),))
-        if self.estop_latched:
+        if self.latch.latched:
             return refuse("the e-stop is latched")
         status = a.status
         faulted = status.fault is not p.Fault.NONE
@@ -535,7 +551,7 @@ class LinearCore:
             verdict, reason = Verdict.CLAMPED, "at the soft limit: held at 0"
         a.activity = Activity.VELOCITY
         a.velocity_um_s = velocity
-        a.command_ns = now_ns
+        a.command.start(now_ns)
         return Decision(verdict, reason)  # SET_VELOCITY goes out from tick(), every loop
 
     @staticmethod
@@ -558,8 +574,7 @@ class LinearCore:
                 self._estop_confirmed = nack is None
             case p.Reset():
                 if nack is None and self._reset_pending:
-                    self.estop_latched = False
-                    self.estop_reason = ""
+                    self.latch.reset("board")  # confirmed: the board's latch is released
                     self._estop_confirmed = False
                 self._reset_pending = False
             case p.Home() | p.MoveAbs() | p.MoveRel() | p.SetVelocity():
@@ -598,13 +613,12 @@ class LinearCore:
         counters.board = board_errors
         self.board_flags = status.board_flags
         latched = bool(status.board_flags & p.BoardFlag.ESTOP_LATCHED)
-        if latched and not self.estop_latched:
-            self.estop_latched = True
-            self.estop_reason = "the board reports its e-stop latched"
+        if latched and not self.latch.latched:
+            self.latch.engage("the board reports its e-stop latched", "board")
             self._estop_confirmed = True
             for a in self._axes:
                 a.drop_command()
-        elif not latched and self.estop_latched and self._estop_confirmed:
+        elif not latched and self.latch.latched and self._estop_confirmed:
             self._estop_resend = True  # the board lost the latch (it must have restarted)
         for a, s in zip(self._axes, status.axes, strict=False):
             a.status = s
@@ -638,23 +652,19 @@ class LinearCore:
         resend_ns = round(self.settings.estop_resend_s * 1e9)
         if (
             self.connected
-            and self.estop_latched
+            and self.latch.latched
             and self._estop_resend
             and (self._last_estop_ns is None or now_ns - self._last_estop_ns >= resend_ns)
         ):
             self._estop_resend = False
             self._last_estop_ns = now_ns
             out.append(p.Estop())
-        deadline_ns = round(self.settings.command_deadline_s * 1e9)
         for a in self._axes:
             if a.activity is not Activity.VELOCITY:
                 continue
-            if a.command_ns is None or now_ns - a.command_ns > deadline_ns:
+            # VELOCITY always holds a command (started and cancelled with the activity).
+            if a.command.expire(now_ns):
                 a.drop_command()
-                a.deadline = (
-                    f"{a.name.value}: no approved velocity command for "
-                    f"{self.settings.command_deadline_s * 1000:.0f} ms: stopped"
-                )
                 if self.connected:
                     out.append(p.Stop(a.index))
             elif self.connected:

@@ -208,7 +208,7 @@ class LinearDriverNode:
             else:
                 log.info("e-stop reset asked by %s", message.operator)
             reason = f"{message.reason} (by {message.operator})"
-            for request in self._core.estop(message.engaged, reason, now):
+            for request in self._core.estop(message.engaged, reason, now, message.operator):
                 self._send(request)
 
     def _handle_commands(self, now: int) -> None:

@@ -60,6 +60,7 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 
 from bris.schemas.messages import DeviceActionKind, Severity
+from bris.shared.safety import CommandDeadline, EStopLatch
 
 # --- the XM430-W210-T -----------------------------------------------------------------------
 
@@ -263,38 +264,53 @@ class CommandGate:
     """
 
     def __init__(self, calibration: Calibration, deadline_ns: int) -> None:
-        if deadline_ns <= 0:
-            raise ValueError("the command deadline must be positive")
         self.calibration = calibration
-        self.deadline_ns = deadline_ns
-        self.estop_latched = False
+        #: The goal's freshness (raises on a deadline that is not positive).
+        self.deadline = CommandDeadline(deadline_ns)
+        self.latch = EStopLatch()
         self.mode = Mode.DISCONNECTED
         self._goal: tuple[int, ...] | None = None
-        self._goal_recv_ns = 0
         n = calibration.tendons
         #: Torque wanted per servo by actions (a reboot leaves a servo off until TORQUE_ON).
         self.torque_wanted: list[bool] = [True] * n
 
     @property
+    def deadline_ns(self) -> int:
+        return self.deadline.deadline_ns
+
+    @property
+    def estop_latched(self) -> bool:
+        return self.latch.latched
+
+    @property
     def has_command(self) -> bool:
         return self._goal is not None
 
-    def estop(self, engaged: bool) -> None:
+    def _drop_goal(self) -> None:
+        self._goal = None
+        self.deadline.cancel()
+
+    def estop(self, engaged: bool, reason: str = "", operator: str = "") -> bool:
+        """An EStop message; True when the latch changed. The reset takes effect at once
+        (torque back on with Goal Current 0 at the next decision): unlike the stepper
+        board, a servo has no e-stop latch of its own to confirm a reset."""
         if engaged:
-            self.estop_latched = True
-            self._goal = None
-        elif self.estop_latched:
-            self.estop_latched = False
-            self._goal = None  # only a command received after the reset moves anything
-            if self.mode is Mode.ESTOP:
-                self.mode = Mode.IDLE
+            changed = self.latch.engage(reason, operator)
+            self._drop_goal()
+            return changed
+        if not self.latch.reset(operator):
+            return False
+        self._drop_goal()  # only a command received after the reset moves anything
+        if self.mode is Mode.ESTOP:
+            self.mode = Mode.IDLE
+        return True
 
     def command(self, torque_nm: Sequence[float], recv_ns: int) -> bool:
         """Take an approved command; False if discarded (e-stop, fault, no bus)."""
-        if self.estop_latched or self.mode not in _ACCEPTING:
+        if self.latch.latched or self.mode not in _ACCEPTING:
             return False
         self._goal = self.calibration.goal_units(torque_nm)
-        self._goal_recv_ns = recv_ns
+        self.deadline.start(recv_ns)
         return True
 
     def action(self, kind: DeviceActionKind, targets: Sequence[int]) -> ActionResult:
@@ -322,21 +338,23 @@ class CommandGate:
         n = self.calibration.tendons
         zeros = (0,) * n
         wanted = tuple(self.torque_wanted)
-        if self.estop_latched:
+        if self.latch.latched:
             return self._set(Mode.ESTOP, zeros, (False,) * n)
         if readings is None:
-            self._goal = None
+            self._drop_goal()
             return self._set(Mode.DISCONNECTED, zeros, wanted)
         if len(readings) != n:
             raise ValueError(f"{len(readings)} readings for {n} servos")
         healthy = tuple(r.hardware_error == 0 for r in readings)
         torque = tuple(w and h for w, h in zip(wanted, healthy, strict=True))
         if not all(healthy):
-            self._goal = None
+            self._drop_goal()
             return self._set(Mode.FAULT, zeros, torque)
         if self._goal is None:
             return self._set(Mode.IDLE, zeros, torque)
-        if now_ns - self._goal_recv_ns > self.deadline_ns:
+        # A stale goal is kept, not expired: the mode says DEADLINE (slack) on every decision
+        # until a fresh command replaces it (the deadline fault follows the mode).
+        if not self.deadline.fresh(now_ns):
             return self._set(Mode.DEADLINE, zeros, torque)
         if not all(t and r.torque_enabled for t, r in zip(torque, readings, strict=True)):
             # Tendons work in antagonistic pairs: one without torque and its opposite

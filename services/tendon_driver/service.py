@@ -298,9 +298,7 @@ class TendonDriverNode:
 
     def _take_inputs(self) -> None:
         for _, estop in self._estops.drain():
-            was = self._gate.estop_latched
-            self._gate.estop(estop.engaged)
-            if was != self._gate.estop_latched:
+            if self._gate.estop(estop.engaged, estop.reason, estop.operator):
                 log.warning(
                     "e-stop %s by %s: %s",
                     "engaged" if estop.engaged else "reset",

@@ -1,10 +1,18 @@
-"""The shared safety primitives: e-stop latch, stream freshness from seq + stamp, presence."""
+"""The shared safety primitives: e-stop latch, command deadline, stream freshness from seq +
+stamp, presence, insertion jam."""
 
 from __future__ import annotations
 
 import pytest
 
-from bris.shared.safety import Arrival, EStopLatch, InsertionJam, Presence, StreamTracker
+from bris.shared.safety import (
+    Arrival,
+    CommandDeadline,
+    EStopLatch,
+    InsertionJam,
+    Presence,
+    StreamTracker,
+)
 
 MS = 1_000_000
 
@@ -18,6 +26,97 @@ def test_estop_latches_until_an_explicit_reset() -> None:
     assert latch.apply(False, "reset", "b") is True
     assert not latch.latched
     assert latch.reset("b") is False
+
+
+#: (engaged, reason) steps → (changed, latched, reason) after each, for both reason policies.
+LATCH_STEPS = [
+    ((True, "pedal"), (True, True, "pedal"), (True, True, "pedal")),
+    ((True, "button"), (False, True, "pedal"), (False, True, "button")),  # a repeat
+    ((False, ""), (True, False, ""), (True, False, "")),  # the explicit reset
+    ((False, ""), (False, False, ""), (False, False, "")),  # nothing to reset
+    ((True, "again"), (True, True, "again"), (True, True, "again")),  # latches anew
+]
+
+
+@pytest.mark.parametrize("restate", [False, True])
+def test_estop_latch_table(restate: bool) -> None:
+    latch = EStopLatch(restate_reason=restate)
+    for index, ((engaged, reason), keep_first, keep_latest) in enumerate(LATCH_STEPS):
+        changed = latch.apply(engaged, reason, f"op{index}")
+        assert (changed, latch.latched, latch.reason) == (keep_latest if restate else keep_first), (
+            f"step {index}"
+        )
+    assert latch.engagements == 2  # a repeat is not a new engagement
+
+
+def test_estop_latch_never_releases_by_itself() -> None:
+    """Only ``reset`` releases: engaging again, however often, keeps it latched."""
+    latch = EStopLatch()
+    latch.engage("pedal", "b")
+    for _ in range(100):
+        latch.engage("pedal", "b")
+    assert latch.latched and latch.operator == "b"
+    assert latch.reset("console") and latch.operator == "console"
+
+
+D_NS = 100 * MS
+
+#: (action, time in ms) → (fresh, holding, lapsed) after it; one deadline of 100 ms.
+DEADLINE_STEPS: list[tuple[str, int, tuple[bool, bool, bool]]] = [
+    ("check", 0, (False, False, False)),  # nothing received yet: not fresh, nothing lapsed
+    ("expire", 500, (False, False, False)),  # nothing in force: nothing to expire
+    ("start", 1000, (True, True, False)),
+    ("expire", 1100, (True, True, False)),  # exactly at the deadline: still holds
+    ("expire", 1101, (False, False, True)),  # past it: stale, cancelled and lapsed
+    ("expire", 1200, (False, False, True)),  # lapsed once; stays reported
+    ("start", 1300, (True, True, False)),  # the next command clears the lapse
+    ("cancel", 1350, (False, False, False)),  # stopped on purpose: no lapse
+    ("expire", 2000, (False, False, False)),
+    ("start", 3000, (True, True, False)),
+    ("expire", 3200, (False, False, True)),
+    ("clear_lapse", 3300, (False, False, False)),  # another kind of command (a waypoint)
+]
+
+
+def test_command_deadline_table() -> None:
+    deadline = CommandDeadline(D_NS)
+    for index, (action, t_ms, expected) in enumerate(DEADLINE_STEPS):
+        now = t_ms * MS
+        if action == "start":
+            deadline.start(now)
+        elif action == "cancel":
+            deadline.cancel()
+        elif action == "clear_lapse":
+            deadline.clear_lapse()
+        elif action == "expire":
+            deadline.expire(now)
+        got = (deadline.fresh(now), deadline.holding, deadline.lapsed)
+        assert got == expected, f"step {index}: {action} at {t_ms} ms"
+
+
+@pytest.mark.parametrize(
+    ("age_ns", "fresh"), [(0, True), (D_NS - 1, True), (D_NS, True), (D_NS + 1, False)]
+)
+def test_command_deadline_boundary(age_ns: int, fresh: bool) -> None:
+    deadline = CommandDeadline(D_NS)
+    deadline.start(5 * MS)
+    assert deadline.age_ns(5 * MS + age_ns) == age_ns
+    assert deadline.fresh(5 * MS + age_ns) is fresh
+    assert deadline.expire(5 * MS + age_ns) is not fresh
+
+
+def test_command_deadline_expires_once() -> None:
+    deadline = CommandDeadline(D_NS)
+    deadline.start(0)
+    assert deadline.expire(D_NS + 1) is True
+    assert deadline.expire(D_NS + 2) is False  # already expired: reported once
+    assert deadline.age_ns(D_NS + 2) is None
+
+
+@pytest.mark.parametrize("bad_ns", [0, -1])
+def test_command_deadline_must_be_positive(bad_ns: int) -> None:
+    with pytest.raises(ValueError, match="the command deadline must be positive"):
+        CommandDeadline(bad_ns)
 
 
 def tracker(**kwargs: int) -> StreamTracker:
