@@ -39,7 +39,11 @@ class MpcWeights(BaseModel):
     position_m: float = Field(default=0.001, gt=0.0, le=0.1)
     velocity_m_s: float = Field(default=0.005, gt=0.0, le=1.0)
     terminal_weight: float = Field(default=3.0, ge=1.0, le=100.0)
-    torque_nm: float = Field(default=0.5, gt=0.0, le=10.0, description="effort about pretension")
+    #: 0.1 N·m (was 0.5): at 0.5 effort was nearly free against tracking and the MPC pulled
+    #: antagonistic tendons together (all four at the 0.15 N·m clamp in a recorded trial),
+    #: which bends nothing and adds friction; it also brings one RTI step nearer the optimum
+    #: (`bris bench mpc` cost gap 0.027 → 0.009).
+    torque_nm: float = Field(default=0.1, gt=0.0, le=10.0, description="effort about pretension")
     insertion_m_s: float = Field(default=0.02, gt=0.0, le=1.0, description="effort")
     torque_rate_nm: float = Field(default=0.01, gt=0.0, le=1.0, description="per period")
     insertion_rate_m_s: float = Field(default=0.005, gt=0.0, le=1.0, description="per period")
