@@ -14,8 +14,10 @@ core's upkeep (velocity lease renewals, deadline stops); then a stream watchdog 
 frame for ``stream_timeout_s`` → probe with GET_STATUS; no answer → unresponsive); then
 state and faults out. Requests block the loop for one round trip (well under a millisecond
 on USB or a pty), or ``reply_timeout_s`` per try when the board does not answer. An e-stop
-goes out at the next step (within one loop period), or at once if it arrives while the
-link waits for a reply.
+goes out at once: between steps the loop waits on its arrival (until shortly before the
+next step) and sends the ESTOP with its confirmation then; while the link waits for a reply
+(a request, its retries, the session's set-up) ESTOP is written between two reads; while
+the port is closed the reconnect is brought forward (the session's halt carries the ESTOP).
 
 The session (protocol § 11): open, ``00``, HELLO (version and mechanics checked), STOP all
 (and ESTOP if the driver's latch is held), wait for rest, SET_KEEPALIVE, SET_MOTION and
@@ -151,7 +153,9 @@ class LinearDriverNode:
         self._faults = bus.publisher(Topics.FAULT)
         self._commands = bus.queue(Topics.LINEAR_APPROVED, maxlen=COMMAND_QUEUE)
         self._estops: collections.deque[EStop] = collections.deque(maxlen=ESTOP_QUEUE)
-        self._estop_now = threading.Event()
+        self._estop_now = threading.Event()  # an engage to put on the line at once
+        self._estop_in = threading.Event()  # any e-stop message: wakes the loop
+        self._period_ns = round(1e9 / config.loop_hz)
         bus.subscribe(Topics.ESTOP, self._on_estop)
         now = self._clock.monotonic_ns()
         self._next_connect_ns = now
@@ -171,6 +175,7 @@ class LinearDriverNode:
         self._estops.append(message)
         if message.engaged:
             self._estop_now.set()
+        self._estop_in.set()
 
     def _urgent(self) -> None:
         """Runs while the link waits for bytes: an e-stop goes out before the reply."""
@@ -198,8 +203,26 @@ class LinearDriverNode:
         except LinkError as exc:
             self._lost(exc, now)
         self._publish(now)
+        self._serve_estops(now + self._period_ns - self._period_ns // 10)
+
+    def _serve_estops(self, until_ns: int) -> None:
+        """Until shortly before the next step: an e-stop is handled the moment it arrives
+        (in lockstep the clock does not wait: it is handled at the next step)."""
+        while not self._stop.is_set():
+            if not self._clock.wait_event(self._estop_in, until_ns):
+                return
+            now = self._clock.monotonic_ns()
+            try:
+                self._handle_estops(now)
+                latched_away = not self._core.connected and self._core.estop_latched
+                if latched_away and now >= self._next_connect_ns:
+                    self._connect(now)
+            except LinkError as exc:
+                self._lost(exc, now)
+            self._publish(now)
 
     def _handle_estops(self, now: int) -> None:
+        self._estop_in.clear()
         while self._estops:
             message = self._estops.popleft()
             if message.engaged:
@@ -210,6 +233,8 @@ class LinearDriverNode:
             reason = f"{message.reason} (by {message.operator})"
             for request in self._core.estop(message.engaged, reason, now, message.operator):
                 self._send(request)
+            if message.engaged and not self._core.connected:
+                self._next_connect_ns = now  # the session's halt carries the ESTOP: now
 
     def _handle_commands(self, now: int) -> None:
         for command in self._commands.drain():

@@ -1,9 +1,26 @@
 """The ``mpc`` service: backbone, tip state and the operator's tip reference in → requests out.
 
-Each period (``loop_hz``, 50 Hz, the horizon's ``dt``) the newest ``sense/backbone``,
-``sense/tip`` and ``cmd/tip/reference`` go to :class:`~bris.services.mpc.core.MpcCore`,
-which solves one real-time iteration of the NMPC (timed here with the monotonic clock;
-over ``control.deadline_s`` → the result is discarded, see the core's fallback policy). Out:
+Each control period the newest ``sense/backbone``, ``sense/tip`` and ``cmd/tip/reference``
+go to :class:`~bris.services.mpc.core.MpcCore`, which solves one real-time iteration of the
+NMPC (timed here with the monotonic clock; over ``control.deadline_s`` → the result is
+discarded, see the core's fallback policy).
+
+When a period starts (``trigger``):
+
+- ``backbone`` (the default): the shape sensor (50 Hz) is the loop's clock. A period starts
+  the moment a backbone arrives, once the tip state sampled with it is in too (the sensor
+  publishes it right after the backbone; waited for up to ``tip_wait_s``), so the command
+  does not wait up to a period of a free-running timer. When backbones stop, a timer takes
+  over: a period ``fallback_after_periods`` periods after the last one, then one every
+  ``1/loop_hz``, so the core still sees the sensors go stale and runs its fallback.
+  Backbones that arrive together start one period, on the newest. The periods run on
+  the service's control thread (the host's tick only starts it and surfaces its failure):
+  a host sleeping between ticks would hold a backbone that arrives meanwhile;
+- ``timer``: a period every ``1/loop_hz``, on the newest samples.
+
+In lockstep (a manual clock: ``services/trials``) a period runs on each tick of the host
+(``loop_hz``) whatever ``trigger`` says: nothing may wait on real time there, and a trial
+stays the same sequence of events it was. Out:
 
 - ``cmd/tendon/request`` (TendonCommand) and ``cmd/linear/request`` (LinearAxisCommand,
   FOB insertion, velocity mode) while the MPC steers or decays its last command, one
@@ -22,8 +39,11 @@ from __future__ import annotations
 
 import json
 import logging
+import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 from pydantic import Field
@@ -43,10 +63,47 @@ NAME = "mpc"
 
 
 class MpcServiceConfig(LoopConfig):
-    loop_hz: float = Field(default=50.0, ge=10.0, le=200.0, description="control rate")
+    loop_hz: float = Field(
+        default=50.0, ge=10.0, le=200.0, description="control rate (the fallback timer's)"
+    )
     artifact: str = Field(default="", description="dynamics artifact path ('' = shipped)")
     lumen_file: str = Field(default="", description="airway centreline JSON ('' = none)")
+    trigger: Literal["backbone", "timer"] = Field(
+        default="backbone", description="a period starts on each backbone, or on a timer"
+    )
+    fallback_after_periods: float = Field(
+        default=1.5,
+        ge=1.0,
+        le=10.0,
+        description="no backbone for this many periods → the timer starts periods",
+    )
+    tip_wait_s: float = Field(
+        default=0.002,
+        ge=0.0,
+        le=0.01,
+        description="after a backbone, how long to wait for the tip state sampled with it",
+    )
     control: ControllerConfig = Field(default_factory=ControllerConfig)
+
+
+@dataclass
+class FallbackTimer:
+    """When the next period is due if no backbone starts one (pure: times in, times out).
+
+    After a backbone-started period the timer waits ``fallback_ns`` (more than a sensor
+    period: a late backbone still starts its own period); after a timer-started one, one
+    ``period_ns``: the loop's rate while the sensor is silent."""
+
+    period_ns: int
+    fallback_ns: int
+    _due_ns: int | None = None
+
+    def ran(self, now_ns: int, *, by_backbone: bool) -> None:
+        self._due_ns = now_ns + (self.fallback_ns if by_backbone else self.period_ns)
+
+    def due_ns(self, now_ns: int) -> int:
+        """The next timer period (``now_ns`` before the first period: at once)."""
+        return now_ns if self._due_ns is None else self._due_ns
 
 
 def load_lumen(path: str) -> Lumen | None:
@@ -59,7 +116,14 @@ def load_lumen(path: str) -> Lumen | None:
 class MpcNode:
     def __init__(self, config: MpcServiceConfig, runtime: Runtime) -> None:
         bus = runtime.bus
+        self._clock = runtime.clock
+        self._stop = runtime.stop
         self._lockstep = is_lockstep(runtime.clock)
+        self._by_backbone = config.trigger == "backbone" and not self._lockstep
+        period_ns = round(1e9 / config.loop_hz)
+        self._period_ns = period_ns
+        self._timer = FallbackTimer(period_ns, round(period_ns * config.fallback_after_periods))
+        self._tip_wait_ns = round(config.tip_wait_s * 1e9)
         if not single_thread_blas():
             log.warning("could not limit BLAS to one thread: solves may be slow")
         loaded = load_model(config.artifact or None)
@@ -76,11 +140,86 @@ class MpcNode:
         self._linear = bus.publisher(Topics.LINEAR_REQUEST)
         self._diagnostics = bus.publisher(Topics.MPC_DIAGNOSTICS)
         self._last_status: m.MpcStatus | None = None
+        #: set by each backbone's arrival (Zenoh's thread); the loop starts a period on it
+        self._wake = threading.Event()
+        #: sample stamps (header ``stamp_ns``) of the newest backbone and tip state received
+        self._backbone_stamp_ns = 0
+        self._tip_stamp_ns = 0
+        self._tip_in = threading.Event()
+        #: periods run, by what started them
+        self.periods = {"backbone": 0, "timer": 0}
+        self._thread: threading.Thread | None = None
+        self._closing = threading.Event()
+        self._failure: BaseException | None = None
+        if self._by_backbone:
+            bus.subscribe(Topics.BACKBONE, self._on_backbone)
+            bus.subscribe(Topics.TIP_STATE, self._on_tip)
+
+    # ---------------------------------------------------------------- hand-over (Zenoh's thread)
+    def _on_backbone(self, msg: m.Backbone) -> None:
+        self._backbone_stamp_ns = msg.header.stamp_ns
+        self._wake.set()
+
+    def _on_tip(self, msg: m.TipState) -> None:
+        self._tip_stamp_ns = msg.header.stamp_ns
+        self._tip_in.set()
 
     def _recv_ns(self, age: int | None, now_ns: int) -> int:
         return now_ns - (age or 0)
 
     def step(self, now_mono_ns: int) -> None:
+        """One host tick. Timer (or lockstep): one period. Backbone: the control thread runs
+        the periods (started here, once); a tick only surfaces its failure."""
+        if not self._by_backbone:
+            self._period(now_mono_ns)
+            self.periods["timer"] += 1
+            return
+        if self._failure is not None:
+            raise RuntimeError("the mpc control thread failed") from self._failure
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._control, name="mpc-control")
+            self._thread.start()
+
+    def _control(self) -> None:
+        """The control thread: a period on each backbone, the fallback timer when they stop.
+        Its own thread, not the host's tick: a host that sleeps between ticks would hold a
+        backbone that arrives meanwhile, and backbones keep one phase to the tick."""
+        clock = self._clock
+        try:
+            while not (self._stop.is_set() or self._closing.is_set()):
+                due_ns = self._timer.due_ns(clock.monotonic_ns())
+                if clock.wait_event(self._wake, due_ns):
+                    self._wake.clear()
+                    if self._closing.is_set():
+                        return
+                    self._await_tip()
+                    self._run_period(by_backbone=True)
+                elif clock.monotonic_ns() >= due_ns:
+                    self._run_period(by_backbone=False)
+        except BaseException as exc:  # the next tick raises it: the process fails as before
+            log.exception("mpc control thread failed")
+            self._failure = exc
+
+    def _await_tip(self) -> None:
+        """The tip state sampled with the newest backbone: it follows it on the wire."""
+        if self._tip_wait_ns <= 0:
+            return
+        deadline_ns = self._clock.monotonic_ns() + self._tip_wait_ns
+        while self._tip_stamp_ns < self._backbone_stamp_ns:
+            self._tip_in.clear()
+            if self._tip_stamp_ns >= self._backbone_stamp_ns:
+                return
+            if not self._clock.wait_event(self._tip_in, deadline_ns):
+                return
+
+    def _run_period(self, *, by_backbone: bool) -> None:
+        now_ns = self._clock.monotonic_ns()
+        self._period(now_ns)
+        self._timer.ran(now_ns, by_backbone=by_backbone)
+        self.periods["backbone" if by_backbone else "timer"] += 1
+
+    def _period(self, now_mono_ns: int) -> None:
+        """One control period on the newest samples: inputs → solve → requests out."""
         core = self._core
         backbone = self._backbone.take()
         if backbone is not None:
@@ -139,7 +278,13 @@ class MpcNode:
             self._last_status = out.status
 
     def close(self) -> None:
-        pass
+        thread, self._thread = self._thread, None
+        if thread is not None:
+            self._closing.set()
+            self._wake.set()
+            thread.join(timeout=2.0)
+            if thread.is_alive():
+                log.warning("the mpc control thread did not stop within 2 s")
 
 
 DEFINITION = ServiceDefinition(

@@ -6,6 +6,7 @@ Only argparse at import time: ``bris --help`` imports every commands module.
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 from bris.shared.lazy import call as _call
 
@@ -29,12 +30,14 @@ def add_commands(
         default="auto",
         help="through the real mpc or the stand-in request publisher (auto: mpc if registered)",
     )
+    loop.add_argument("--logs", type=Path, default=None, help="keep the services' logs in DIR")
     loop.set_defaults(
         handler=lambda a: _call(
             "bris.services.supervisor.bench:main",
             as_json=a.json,
             seconds=a.seconds,
             chain=a.chain,
+            log_dir=a.logs,
         )
     )
     table = sub.add_parser(

@@ -10,9 +10,12 @@ loop (``loop_hz``) does the work in :class:`~bris.services.supervisor.core.Super
    clamped, the command on its ``*_APPROVED`` key (this is the only publisher of those);
 3. condition transitions and fault changes (``safety/fault``); ``safety/phase`` on each
    change and ``safety/state`` + ``safety/phase`` at ``state_hz``;
-4. on a wall clock, until shortly before the next iteration, a request or an e-stop that
-   arrives is handled at once (an approval does not wait for the next cycle); in lockstep
-   (a manual clock) arrivals wait for the next tick.
+4. on a wall clock, a request or an e-stop is handled the moment it arrives, by the gate
+   thread (an approval waits neither for the next cycle nor in a gap between two: the
+   host's loop sleeps between ticks, and requests that come at a fixed phase to the tick —
+   the MPC's, one per backbone — could otherwise wait in that gap every time); the core is
+   one object, used under one lock by the tick and the gate thread. In lockstep (a manual
+   clock) there is no thread: arrivals wait for the next tick.
 
 The gate rules, the procedure and the fallback: :mod:`bris.services.supervisor.core` and
 ``docs/safety.md``.
@@ -40,7 +43,7 @@ from bris.services.supervisor.core import (
     SupervisorSettings,
 )
 from bris.shared.bus import LatestReader, Publisher
-from bris.shared.clock import Clock
+from bris.shared.clock import Clock, is_lockstep
 from bris.shared.service import LoopConfig, Runtime, ServiceDefinition
 
 log = logging.getLogger("bris.supervisor")
@@ -116,6 +119,12 @@ class SupervisorNode:
         self._state_period_ns = round(1e9 / config.state_hz)
         self._core = SupervisorCore(config.policy, self._now())
         self._wake = threading.Event()
+        #: the core and the publishers, between the tick and the gate thread
+        self._lock = threading.Lock()
+        self._gate_thread: threading.Thread | None = None
+        self._threaded = not is_lockstep(clock)
+        self._closing = threading.Event()
+        self._failure: BaseException | None = None
         self._alive: collections.deque[tuple[str, bool]] = collections.deque(maxlen=1024)
         self._alive_lock = threading.Lock()
         self._estops = Inbox(ESTOP_QUEUE, self._wake, clock)
@@ -164,7 +173,33 @@ class SupervisorNode:
 
     # ---------------------------------------------------------------- loop
     def step(self, now_mono_ns: int) -> None:
-        self._wake.clear()
+        if not self._threaded:
+            self._wake.clear()
+            self._tick(now_mono_ns)
+            self._serve_arrivals(now_mono_ns + self._period_ns - self._period_ns // 10)
+            return
+        if self._failure is not None:
+            raise RuntimeError("the supervisor's gate thread failed") from self._failure
+        with self._lock:
+            self._tick(now_mono_ns)
+        if self._gate_thread is None:
+            self._gate_thread = threading.Thread(target=self._gate, name="supervisor-gate")
+            self._gate_thread.start()
+
+    def _gate(self) -> None:
+        """The gate thread: requests and e-stops the moment they arrive."""
+        try:
+            while not (self._stop.is_set() or self._closing.is_set()):
+                if not self._wake.wait(self._period_ns / 1e9):
+                    continue
+                self._wake.clear()
+                with self._lock:
+                    self._arrivals()
+        except BaseException as exc:  # the next tick raises it: the process fails as before
+            log.exception("the supervisor's gate thread failed")
+            self._failure = exc
+
+    def _tick(self, now_mono_ns: int) -> None:
         now = self._now()
         with self._alive_lock:
             changes = list(self._alive)
@@ -182,18 +217,20 @@ class SupervisorNode:
         if now.mono_ns >= self._next_state_ns:
             self._publish_state()
             self._next_state_ns = now.mono_ns + self._state_period_ns
-        self._serve_arrivals(now_mono_ns + self._period_ns - self._period_ns // 10)
 
     def _serve_arrivals(self, until_ns: int) -> None:
-        """Until shortly before the next cycle: requests and e-stops at once (in lockstep the
+        """Lockstep: until shortly before the next cycle, requests and e-stops at once (the
         clock does not wait: everything delivered has been taken already)."""
         while not self._stop.is_set():
             if not self._clock.wait_event(self._wake, until_ns):
                 return
             self._wake.clear()
-            self._take_estops()
-            self._take_streams(self._now())
-            self._take_requests()
+            self._arrivals()
+
+    def _arrivals(self) -> None:
+        self._take_estops()
+        self._take_streams(self._now())
+        self._take_requests()
 
     def _take_estops(self) -> None:
         for recv, msg in self._estops.drain():
@@ -297,7 +334,13 @@ class SupervisorNode:
         self._send_phase(self._core.phase_message())
 
     def close(self) -> None:
-        pass
+        thread, self._gate_thread = self._gate_thread, None
+        if thread is not None:
+            self._closing.set()
+            self._wake.set()
+            thread.join(timeout=2.0)
+            if thread.is_alive():
+                log.warning("the supervisor's gate thread did not stop within 2 s")
 
 
 DEFINITION = ServiceDefinition(

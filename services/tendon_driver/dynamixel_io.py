@@ -24,6 +24,17 @@ earlier, timed-out Sync Read of another block (the present block's bytes read as
 block, say) would decode as nonsense hardware-error bits. :class:`LengthCheckedPacketHandler`
 skips any reply whose parameter count is not the one requested (counted as stale).
 
+E-stop between packets. ``between`` (a hook of the caller's) runs before every packet the
+driver sends (each attempt, each retry), so the caller can put the e-stop's Sync Writes on
+the line between two packets of a longer exchange (start-up, a retry loop). ``urgent`` (an
+event the caller sets when an e-stop arrives) also cuts the current receive wait short: as
+soon as the line time of the replies asked for (``tx_time_per_byte · length``) plus
+``reply_margin_ms`` (the servos' turnaround and return delays) has passed, so the e-stop's
+packet cannot collide with a reply still on the half-duplex line; the wait for the USB
+adapter's latency timer is what is skipped. The cut attempt does not count as a failure or
+a retry: the hook runs and the same transaction goes again (a late reply to it is a reply
+to the same request).
+
 A Sync Read of four servos is bounded by one packet timeout: once it expires the SDK
 reports every remaining servo's reply as timed out. A failed transaction is repeated up to
 ``retries`` times (counted in :attr:`DynamixelIO.retries`); a status packet's own error
@@ -45,6 +56,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import termios
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -78,6 +90,8 @@ PORT_ERRORS: tuple[type[BaseException], ...] = (OSError, termios.error, serial.S
 PROTOCOL_VERSION = 2.0
 ERROR_NUMBER_MASK = 0x7F  # status error byte without the alert bit
 ALERT_BIT = 0x80
+#: Receive waits cut short by ``urgent`` in one call before it counts them as attempts.
+MAX_INTERRUPTS = 4
 
 
 class Address:
@@ -155,16 +169,48 @@ class BoundedPortHandler(sdk.PortHandler):  # type: ignore[misc]
     """The SDK's port handler with a configurable latency timer, a monotonic clock and a
     write timeout (see the module notes)."""
 
-    def __init__(self, port_name: str, latency_timer_ms: float, write_timeout_s: float) -> None:
+    def __init__(
+        self,
+        port_name: str,
+        latency_timer_ms: float,
+        write_timeout_s: float,
+        *,
+        urgent: threading.Event | None = None,
+        reply_margin_ms: float = 1.0,
+    ) -> None:
         super().__init__(port_name)
         self.latency_timer_ms = latency_timer_ms
         self.write_timeout_s = write_timeout_s
+        self.urgent = urgent
+        self.reply_margin_ms = reply_margin_ms
+        #: the replies' line time plus the margin: after it the line is quiet
+        self.line_time_ms = 0.0
+        #: a receive wait was cut short by ``urgent`` (the caller resets it)
+        self.interrupted = False
 
     def setPacketTimeout(self, packet_length: int) -> None:  # noqa: N802 - SDK name
         self.packet_start_time = self.getCurrentTime()
+        self.line_time_ms = self.tx_time_per_byte * packet_length + self.reply_margin_ms
         self.packet_timeout = (
             self.tx_time_per_byte * packet_length + self.latency_timer_ms * 2.0 + 2.0
         )
+
+    def setPacketTimeoutMillis(self, msec: float) -> None:  # noqa: N802 - SDK name
+        self.packet_start_time = self.getCurrentTime()
+        self.line_time_ms = msec
+        self.packet_timeout = msec
+
+    def isPacketTimeout(self) -> bool:  # noqa: N802 - SDK name
+        urgent = self.urgent
+        if (
+            urgent is not None
+            and urgent.is_set()
+            and self.getTimeSinceStart() > min(self.line_time_ms, self.packet_timeout)
+        ):
+            self.interrupted = True
+            self.packet_timeout = 0
+            return True
+        return bool(super().isPacketTimeout())
 
     def getCurrentTime(self) -> float:  # noqa: N802 - SDK name
         return time.monotonic_ns() / 1e6
@@ -213,8 +259,17 @@ class DynamixelIO:
         latency_timer_ms: float = 16.0,
         write_timeout_s: float = 0.1,
         retries: int = 2,
+        between: Callable[[], None] | None = None,
+        urgent: threading.Event | None = None,
+        reply_margin_ms: float = 1.0,
     ) -> None:
         self.port_name = port
+        self.between = between
+        self.urgent = urgent
+        self.reply_margin_ms = reply_margin_ms
+        self._in_between = False
+        #: receive waits cut short by ``urgent``, since this object was made
+        self.interrupts = 0
         self.baudrate = baudrate
         self.ids = tuple(ids)
         self.latency_timer_ms = latency_timer_ms
@@ -243,7 +298,13 @@ class DynamixelIO:
     def open(self) -> None:
         """Open the port; :class:`PortError` if it cannot be."""
         self.close()
-        port = BoundedPortHandler(self.port_name, self.latency_timer_ms, self.write_timeout_s)
+        port = BoundedPortHandler(
+            self.port_name,
+            self.latency_timer_ms,
+            self.write_timeout_s,
+            urgent=self.urgent,
+            reply_margin_ms=self.reply_margin_ms,
+        )
         try:
             if not port.openPort() or not port.setBaudRate(self.baudrate):
                 raise PortError(f"cannot open {self.port_name} at {self.baudrate} baud")
@@ -271,29 +332,59 @@ class DynamixelIO:
             raise PortError(f"{self.port_name} is not open")
         return self._port
 
+    def _between(self) -> None:
+        """The caller's hook, before a packet goes out (never from within itself)."""
+        if self.between is None or self._in_between:
+            return
+        self._in_between = True
+        try:
+            self.between()
+        finally:
+            self._in_between = False
+
     def _guard(self, call: Callable[[], T]) -> T:
-        """Run an SDK call; a port failure becomes :class:`PortError`."""
-        port = self._require()
+        """Run an SDK call (the ``between`` hook first); a port failure becomes
+        :class:`PortError`."""
+        self._require()
+        self._between()
+        port = self._require()  # the hook may have lost the port
         port.is_using = False  # single-threaded: a stuck flag only follows an exception
+        port.interrupted = False
         try:
             return call()
         except PORT_ERRORS as exc:
             raise PortError(f"{self.port_name}: {type(exc).__name__}: {exc}") from exc
 
+    def _was_interrupted(self) -> bool:
+        port = self._port
+        if port is None or not port.interrupted:
+            return False
+        port.interrupted = False
+        self.interrupts += 1
+        return True
+
     def _retrying(self, what: str, attempt: Callable[[], tuple[int, int, T]]) -> T:
         """Up to 1 + retries attempts of (result, error, value); errors in the status byte
-        other than CRC are final (retrying a refused write gets the same answer)."""
+        other than CRC are final (retrying a refused write gets the same answer). An attempt
+        whose wait ``urgent`` cut short is repeated without counting (up to
+        ``MAX_INTERRUPTS``), the hook first."""
         result, error = sdk.COMM_TX_FAIL, 0
-        for n in range(1 + self.max_retries):
-            if n:
-                self.retries += 1
+        n = interrupts = 0
+        while n < 1 + self.max_retries:
             result, error, value = self._guard(attempt)
+            if result != sdk.COMM_SUCCESS and self._was_interrupted():
+                interrupts += 1
+                if interrupts <= MAX_INTERRUPTS:
+                    continue
             if result == sdk.COMM_SUCCESS:
                 number = error & ERROR_NUMBER_MASK
                 if number == 0:
                     return value
                 if number != 3:  # CRC error at the servo: the instruction was garbled
                     break
+            n += 1
+            if n < 1 + self.max_retries:
+                self.retries += 1
         raise CommError(what, result, error)
 
     # ---------------------------------------------------------------- single transactions

@@ -18,6 +18,12 @@ Each loop iteration (``loop_hz``, at least 100 Hz):
    the moment it arrives (one Sync Write; ``write_on_arrival``), so command-to-servo
    latency does not wait for the next cycle.
 
+An e-stop does not wait for the cycle either: while the loop is inside a bus exchange (a
+Sync Read, its retries, the start-up after a reconnect) the e-stop's Goal Current 0 and
+Torque Enable 0 go out between two packets, and a receive wait in progress is cut short
+once the line is quiet (see :mod:`~bris.services.tendon_driver.dynamixel_io`). An e-stop
+while the port is closed brings the reconnect forward (start-up begins with torque off).
+
 When the port fails or the bus stops answering (``max_failed_iterations`` in a row) the
 driver sends Goal Current 0 as a last try, closes the port, publishes ``connected=False``
 and a fault, and reopens with exponential backoff, re-running the whole start-up each
@@ -75,6 +81,8 @@ M = TypeVar("M", m.TendonCommand, m.EStop)
 MAX_ARRIVAL_WRITES = 2
 WATCHDOG_CHECK_EVERY = 10  # iterations between Bus Watchdog reads
 TORQUE_RETRY_NS = 250_000_000  # between attempts to switch one servo's torque on
+#: A servo's turnaround before its status packet, ms (e-Manual: well under this at 0 delay).
+REPLY_MARGIN_MS = 1.0
 #: Baud rates the XM430 supports (Baud Rate (8) values 0..7).
 XM430_BAUDRATES = (9_600, 57_600, 115_200, 1_000_000, 2_000_000, 3_000_000, 4_000_000, 4_500_000)
 
@@ -178,6 +186,10 @@ class TendonDriverConfig(LoopConfig):
         )
 
 
+class PreemptedError(Exception):
+    """An e-stop was written in the middle of a bus cycle: the cycle ends there."""
+
+
 class Inbox(Generic[M]):
     """Hand-over from the bus callback: the newest ``maxlen`` messages with their receive
     times; every arrival wakes the loop."""
@@ -207,12 +219,18 @@ class TendonDriverNode:
         self._settings = config.servo_settings()
         self._gate = CommandGate(self._calibration, round(config.command_deadline_s * 1e9))
         self._faults = FaultBook()
+        #: an engaged e-stop arrived (Zenoh's thread): the bus I/O lets it through at once
+        self._urgent = threading.Event()
         self._io = DynamixelIO(
             config.port,
             config.baudrate,
             config.ids,
             latency_timer_ms=config.latency_timer_ms,
             retries=config.retries,
+            between=self._between_packets,
+            urgent=self._urgent,
+            # turnaround plus every servo's return delay before its reply of a Sync Read
+            reply_margin_ms=REPLY_MARGIN_MS + len(config.ids) * config.return_delay_us / 1e3,
         )
         bus = runtime.bus
         self._clock = runtime.clock
@@ -222,7 +240,7 @@ class TendonDriverNode:
         self._commands: Inbox[m.TendonCommand] = Inbox(1, self._wake, runtime.clock)
         self._estops: Inbox[m.EStop] = Inbox(64, self._wake, runtime.clock)
         bus.subscribe(Topics.TENDON_APPROVED, self._commands.put)
-        bus.subscribe(Topics.ESTOP, self._estops.put)
+        bus.subscribe(Topics.ESTOP, self._on_estop)
         self._actions = bus.queue(Topics.TENDON_ACTION_APPROVED, maxlen=16)
         self._state = bus.publisher(Topics.TENDON_STATE)
         self._fault_pub = bus.publisher(Topics.FAULT)
@@ -238,6 +256,7 @@ class TendonDriverNode:
         self._torque_attempt_ns: dict[int, int] = {}
         self._reboot_grace_until_ns = 0
         self._decision: Decision | None = None
+        self._in_cycle = False
         cal = self._calibration
         log.info(
             "tendon caps %s N·m = %s N at r = %.4f m (k_t %.4f N·m/A, current limit %.3f A = %d)",
@@ -296,7 +315,30 @@ class TendonDriverNode:
                 return
             writes += 1
 
-    def _take_inputs(self) -> None:
+    def _on_estop(self, message: m.EStop) -> None:
+        """Zenoh's thread: hand over; an engage also interrupts the bus I/O."""
+        self._estops.put(message)
+        if message.engaged:
+            self._urgent.set()
+
+    def _between_packets(self) -> None:
+        """Runs before each packet the I/O sends (and after a receive wait an e-stop cut
+        short): an engaged e-stop goes to the servos now, not after the exchange."""
+        if not self._urgent.is_set():
+            return
+        self._urgent.clear()
+        self._take_estops()
+        decision = self._gate.decide(self._clock.monotonic_ns(), self._readings)
+        if decision.mode is not Mode.ESTOP:
+            return
+        self._decision = decision
+        self._io.write_goals(decision.goal_units)
+        self._io.write_torque([(i, False) for i in self._io.ids])
+        log.warning("e-stop during a bus exchange: goal 0 and torque off written at once")
+        if self._in_cycle:
+            raise PreemptedError  # the rest of this cycle was decided before the e-stop
+
+    def _take_estops(self) -> None:
         for _, estop in self._estops.drain():
             if self._gate.estop(estop.engaged, estop.reason, estop.operator):
                 log.warning(
@@ -305,6 +347,12 @@ class TendonDriverNode:
                     estop.operator,
                     estop.reason,
                 )
+                if estop.engaged and not self._io.is_open:
+                    self._next_connect_ns = 0  # start-up turns the torque off: try now
+
+    def _take_inputs(self) -> None:
+        self._urgent.clear()  # the e-stops are taken here
+        self._take_estops()
         for recv_ns, command in self._commands.drain():
             self._gate.command(command.torque_nm.tolist(), recv_ns)
 
@@ -336,6 +384,15 @@ class TendonDriverNode:
         return reboot
 
     def _cycle(self, now_ns: int, reboot: tuple[int, ...]) -> None:
+        self._in_cycle = True
+        try:
+            self._cycle_inner(now_ns, reboot)
+        except PreemptedError:
+            log.info("bus cycle cut short by an e-stop")
+        finally:
+            self._in_cycle = False
+
+    def _cycle_inner(self, now_ns: int, reboot: tuple[int, ...]) -> None:
         io = self._io
         decision = self._gate.decide(now_ns, self._readings)
         self._decision = decision

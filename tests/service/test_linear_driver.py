@@ -11,6 +11,7 @@ moving again until a new command says so. Every wait is on a condition with a de
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -20,10 +21,13 @@ import pytest
 
 from bris.schemas import messages as m
 from bris.schemas.topics import Topics
+from bris.services.linear_driver.service import LinearDriverConfig, LinearDriverNode
 from bris.services.sim.wire.pty_device import PtyDevice
 from bris.services.sim.wire.stepper_board import AxisMode, BoardConfig, StepperBoard
-from bris.shared.bus import Publisher, QueueReader
+from bris.shared.bus import Bus, MemoryNetwork, MemoryTransport, Publisher, QueueReader
+from bris.shared.clock import WallClock
 from bris.shared.launch import Launcher
+from bris.shared.service import Runtime
 from bris.shared.wire import stepper as wire
 from tests.bus_wait import wait_until
 
@@ -439,3 +443,44 @@ def test_a_stalled_axis(rig: Rig) -> None:
     fob = rig.axis(FOB)
     assert fob is not None and fob.fault is None and fob.homed
     rig.drive(FOB, 0.005, lambda: rig.board_axis(FOB)[0] is AxisMode.VELOCITY, "moving again")
+
+
+# ----------------------------------------------------------------------------- e-stop wake
+
+
+class EStopDuringTheWait(WallClock):
+    """A wall clock whose first wait between steps delivers an e-stop (as Zenoh's thread
+    would): the loop must send it then, not at its next step."""
+
+    def __init__(self) -> None:
+        self.deliver: Callable[[], None] | None = None
+
+    def wait_event(self, event: threading.Event, monotonic_deadline_ns: int) -> bool:
+        if self.deliver is not None:
+            deliver, self.deliver = self.deliver, None
+            deliver()
+        return super().wait_event(event, monotonic_deadline_ns)
+
+
+def test_an_estop_between_steps_reaches_the_board_before_the_next_step(tmp_path: Path) -> None:
+    clock = EStopDuringTheWait()
+    network = MemoryNetwork(clock)
+    bus = Bus(MemoryTransport(network), rig="rig1", source=DRIVER, clock=clock)
+    console = Bus(MemoryTransport(network), rig="rig1", source="console", clock=clock)
+    estop = console.publisher(Topics.ESTOP)
+    link = tmp_path / "stepper"
+    with PtyDevice(StepperBoard(), link=link, name="stepper-wake") as pty:
+        config = LinearDriverConfig(port=str(link))
+        node = LinearDriverNode(config, Runtime(bus, clock, threading.Event(), DRIVER))
+        try:
+            node.step(clock.monotonic_ns())  # connects; no e-stop yet
+            assert node.core.connected and not pty.device.estop_latched
+            clock.deliver = lambda: estop.send(engaged=True, reason="test", operator="b")
+            node.step(clock.monotonic_ns())  # the e-stop comes while the step waits
+            with pty.exclusive() as board:
+                assert board.estop_latched  # sent and latched within that step
+            assert node.core.estop_latched
+        finally:
+            node.close()
+            bus.close()
+            console.close()

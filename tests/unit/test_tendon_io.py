@@ -1,9 +1,22 @@
-"""The tendon driver's Sync Read receive never decodes a late reply as the current one."""
+"""The tendon driver's bus I/O: a late reply is never decoded as the current one, and an
+e-stop goes out between packets, cutting a receive wait short."""
 
 from __future__ import annotations
 
+import threading
+from pathlib import Path
+
+import pytest
+
+from bris.services.sim.wire.dynamixel_bus import xm430_bus
 from bris.services.sim.wire.dynamixel_protocol import build_status
-from bris.services.tendon_driver.dynamixel_io import LengthCheckedPacketHandler
+from bris.services.sim.wire.pty_device import PtyDevice
+from bris.services.tendon_driver.dynamixel_io import (
+    STATUS_BLOCK,
+    CommError,
+    DynamixelIO,
+    LengthCheckedPacketHandler,
+)
 
 STATUS_BLOCK_BYTES = 7  # Torque Enable .. Hardware Error Status
 PRESENT_BLOCK_BYTES = 10  # Present Current .. Present Position
@@ -49,3 +62,116 @@ def test_only_stale_replies_time_out_with_no_data() -> None:
     data, result, _ = handler.readRx(FakePort(late), 1, STATUS_BLOCK_BYTES)
     assert data == [] and result != 0
     assert handler.stale_replies == 1
+
+
+# --- an e-stop between packets ------------------------------------------------------------
+
+SYNC_READ = 0x82
+SYNC_WRITE = 0x83
+
+
+class EStopMidRead:
+    """The emulated bus, but the first Sync Read is not answered: it "arrives" an e-stop
+    instead (sets ``urgent``), as if the operator pressed it while the driver waited."""
+
+    def __init__(self, urgent: threading.Event) -> None:
+        self.bus = xm430_bus()
+        self.urgent = urgent
+        #: (instruction, first parameter byte) of every packet the servos heard
+        self.heard: list[tuple[int, int]] = []
+        self._muted_once = False
+
+    def feed(self, data: bytes, now_s: float) -> bytes:
+        packets = [
+            (data[i + 7], data[i + 8]) for i in range(len(data) - 8) if data[i : i + 4] == HEADER
+        ]
+        self.heard += packets
+        out = self.bus.feed(data, now_s)
+        if not self._muted_once and any(inst == SYNC_READ for inst, _ in packets):
+            self._muted_once = True
+            self.urgent.set()
+            return b""
+        return out
+
+    def tick(self, now_s: float) -> bytes:
+        return self.bus.tick(now_s)
+
+
+HEADER = b"\xff\xff\xfd\x00"
+
+
+def test_an_estop_cuts_a_receive_wait_short_and_goes_out_between_packets(
+    tmp_path: Path,
+) -> None:
+    urgent = threading.Event()
+    device = EStopMidRead(urgent)
+    written: list[str] = []
+
+    def between() -> None:  # what the driver's shell does: the e-stop's two Sync Writes
+        if urgent.is_set():
+            urgent.clear()
+            io.write_goals([0, 0, 0, 0])
+            io.write_torque([(i, False) for i in io.ids])
+            written.append("estop")
+
+    with PtyDevice(device, link=tmp_path / "dxl", name="dxl-estop") as pty:
+        # a long latency timer: the reply timeout (2 × 200 + 2 ms) cannot come first
+        io = DynamixelIO(
+            pty.port,
+            1_000_000,
+            (1, 2, 3, 4),
+            latency_timer_ms=200.0,
+            retries=0,
+            between=between,
+            urgent=urgent,
+        )
+        io.open()
+        try:
+            io.write_torque([(i, True) for i in io.ids])
+            device.heard.clear()
+            readings = io.read_state()  # no retries: only the cut wait is repeated
+        finally:
+            io.close()
+    assert written == ["estop"]
+    assert io.interrupts == 1 and io.retries == 0
+    assert len(readings) == 4 and not any(r.torque_enabled for r in readings)
+    # the Sync Read, the e-stop's Goal Current (102) and Torque Enable (64), the Sync Read again
+    # (from the first Sync Read on: the torque-on write before it may be heard after the
+    # ``clear`` above, the device runs on its own thread)
+    heard = [p for p in device.heard if p[0] in (SYNC_READ, SYNC_WRITE)]
+    first_read = heard.index((SYNC_READ, STATUS_BLOCK[0]))
+    assert heard[first_read : first_read + 4] == [
+        (SYNC_READ, STATUS_BLOCK[0]),
+        (SYNC_WRITE, 102),
+        (SYNC_WRITE, 64),
+        (SYNC_READ, STATUS_BLOCK[0]),
+    ]
+
+
+def test_without_an_estop_a_missing_reply_still_fails_after_its_retries(tmp_path: Path) -> None:
+    class Silent:
+        def feed(self, data: bytes, now_s: float) -> bytes:
+            return b""
+
+        def tick(self, now_s: float) -> bytes:
+            return b""
+
+    calls: list[int] = []
+    with PtyDevice(Silent(), link=tmp_path / "dxl", name="dxl-silent") as pty:
+        io = DynamixelIO(
+            pty.port,
+            1_000_000,
+            (1,),
+            latency_timer_ms=1.0,
+            retries=1,
+            between=lambda: calls.append(1),
+            urgent=threading.Event(),
+        )
+        io.open()
+        try:
+            with pytest.raises(CommError):
+                io.ping(1)
+        finally:
+            io.close()
+    assert io.retries == 1 and io.interrupts == 0
+    assert len(calls) == 2  # the hook ran before each attempt
