@@ -24,9 +24,7 @@ No bus, no clock, no threads. The steps, each a function or a small class tested
    coordinates ``S = s + kappa * u`` is the same for every frame; a weighted least-squares fit
    of (kappa, S) over the frames (a prior on kappa from the nominal tracheal diameter until
    the FOB has travelled ``min_travel_m``) gives the distance ``D = S - s`` by dead reckoning,
-   also where the carina is out of view (inside a bronchus). A relative backend's ``u`` first
-   goes through that backend's calibration (:func:`calibrate`, knots fitted on development
-   frames): a network's depth is not exactly proportional to the true one.
+   also where the carina is out of view (inside a bronchus).
 6. :class:`ZoneClassifier` - zone from the distance with the configured thresholds and
    hysteresis: a move toward the carina (I → II → III) happens at the threshold (never
    late), a move back needs ``hysteresis_m`` beyond it, and Zone III is left only when the
@@ -43,7 +41,6 @@ No bus, no clock, no threads. The steps, each a function or a small class tested
 from __future__ import annotations
 
 import functools
-import itertools
 import math
 from dataclasses import dataclass, field, replace
 
@@ -63,20 +60,6 @@ from bris.services.perception.backends import DepthMap, field_stop_mask
 
 #: Depth maps are analysed at this size (square): the ridge stays a few pixels wide at 5 cm.
 WORK_PX = 128
-#: The shipped ``tiny`` weights' calibration of the carina's ring-normalised reading
-#: (measured, true), fitted on the development sequences (docs/perception.md); re-fit it
-#: with the weights.
-TINY_DISTANCE_CALIBRATION: tuple[tuple[float, float], ...] = (
-    (0.5, 0.498),
-    (1.0, 1.062),
-    (1.5, 1.631),
-    (2.0, 2.182),
-    (2.5, 2.639),
-    (3.0, 3.033),
-    (3.5, 3.546),
-    (4.0, 3.988),
-    (5.0, 4.856),
-)
 
 
 class _Params(BaseModel):
@@ -100,9 +83,10 @@ class ZoneParams(_Params):
     zone3_below_m: float = Field(default=ZONE_III_BELOW_M, gt=0.0, le=0.05)
     zone2_below_m: float = Field(default=ZONE_II_BELOW_M, gt=0.0, le=0.2)
     #: Zone III may be entered this much early: a safety bias against calling a true Zone III
-    #: frame Zone II, for a backend whose distance near the carina can read long. 0 here (the
-    #: oracle's); a backend named in ``PerceptionParams.zone3_margin_by_backend`` runs with
-    #: its own instead (``tiny``: 2.5 mm; docs/perception.md).
+    #: frame Zone II. Off by default: on the development airways the tiny backend's
+    #: distance near the carina reads 1-3 mm short (a bias toward Zone III already), no
+    #: Zone III frame was called II without it, and 1.5 mm cost 8 correct Zone II frames of 813
+    #: (docs/perception.md). Set it for a backend that reads long near the carina.
     zone3_margin_m: float = Field(default=0.0, ge=0.0, le=0.01)
     hysteresis_m: float = Field(default=0.002, ge=0.0, le=0.02)
 
@@ -121,12 +105,9 @@ class CarinaParams(_Params):
     min_contrast: float = Field(default=0.12, gt=0.0, lt=1.0)
     full_contrast: float = Field(default=0.45, gt=0.0, le=1.0)
     #: An anatomical prior: in adults the carina lies 23–27 cm past the incisors (the FOB
-    #: axis' zero; 21 cm the shortest the simulator's airway specs allow, and its axis reads
-    #: about 1 cm more than the airway's length), so a fork seen much nearer is the
-    #: laryngopharynx — the larynx and the oesophagus entrance side by side look like two
-    #: openings with a ridge — not the carina. 20 cm (was 18): at 18 the bound missed
-    #: pharynx frames of the longer development airways, which then read Zone II or unknown.
-    min_incisors_to_carina_m: float = Field(default=0.20, ge=0.0, le=0.4)
+    #: axis' zero), so a fork seen much nearer is the laryngopharynx — the larynx and the
+    #: oesophagus entrance side by side look like two openings with a ridge — not the carina.
+    min_incisors_to_carina_m: float = Field(default=0.18, ge=0.0, le=0.4)
 
 
 class ScaleParams(_Params):
@@ -201,22 +182,7 @@ class PerceptionParams(_Params):
     #: airways (docs/perception.md). The far end over this ratio stands in for the carina's
     #: distance in the zone logic (hysteresis included): Zone I beyond the window, Zone II
     #: inside it - never Zone III, and no distance is reported. Backends not named: 1.
-    far_end_ratio: dict[str, float] = Field(default_factory=lambda: {"tiny": 1.13})
-    #: Per backend, the ring-normalised depth reading ``u`` as measured → as it should read
-    #: (the true distance over the true ring depth): knots ``(measured, true)``, both strictly
-    #: increasing, interpolated linearly and proportionally (through 0) beyond the ends. A
-    #: network's depth is not exactly proportional to the true one (the ``tiny`` one reads
-    #: 6-9 % short 5-20 mm from the carina and 2-3 % long at 30-40 mm), which bends the
-    #: odometry fit near the carina; fitted on development frames (docs/perception.md).
-    #: Backends not named: the identity. **A re-trained network needs this re-fitted.**
-    distance_calibration: dict[str, tuple[tuple[float, float], ...]] = Field(
-        default_factory=lambda: {"tiny": TINY_DISTANCE_CALIBRATION}
-    )
-    #: Per backend, the Zone III margin (``zones.zone3_margin_m``, enter Zone III that much
-    #: early) it runs with instead of the zones' own: a safety bias sized to the backend's
-    #: near-carina error. ``tiny``: 2.5 mm - the least that called no development Zone III
-    #: frame II was 2.3 mm (docs/perception.md); the oracle and others: the zones' (0).
-    zone3_margin_by_backend: dict[str, float] = Field(default_factory=lambda: {"tiny": 0.0025})
+    far_end_ratio: dict[str, float] = Field(default_factory=lambda: {"tiny": 1.10})
     #: A far end nearer than this (after the ratio) is no lumen (a wall, a bend): unknown.
     far_end_min_m: float = Field(default=0.025, ge=0.0, le=0.2)
     far_end_confidence: float = Field(default=0.4, ge=0.0, le=1.0)
@@ -236,37 +202,7 @@ class PerceptionParams(_Params):
             raise ValueError(f"cue_table lacks {sorted(z.value for z in missing)}")
         if self.cue_table[Zone.UNKNOWN] is Cue.ADVANCE:
             raise ValueError("cue_table: an unknown zone can never mean Advance")
-        for name, margin in self.zone3_margin_by_backend.items():
-            try:
-                ZoneParams.model_validate({**self.zones.model_dump(), "zone3_margin_m": margin})
-            except ValueError as exc:
-                raise ValueError(f"zone3_margin_by_backend[{name!r}]: {exc}") from None
-        for name, knots in self.distance_calibration.items():
-            measured = [k[0] for k in knots]
-            true = [k[1] for k in knots]
-            if not knots or min(measured + true) <= 0.0:
-                raise ValueError(f"distance_calibration[{name!r}]: knots must be positive")
-            if any(b <= a for a, b in itertools.pairwise(measured)) or any(
-                b <= a for a, b in itertools.pairwise(true)
-            ):
-                raise ValueError(
-                    f"distance_calibration[{name!r}]: knots must increase in both coordinates"
-                )
         return self
-
-
-def calibrate(u: float, knots: tuple[tuple[float, float], ...]) -> float:
-    """``u`` through the calibration ``knots`` (see ``PerceptionParams.distance_calibration``):
-    piecewise linear inside, proportional beyond the ends (so 0 stays 0 and it stays
-    monotonic); the identity with no knots."""
-    if not knots or not math.isfinite(u):
-        return u
-    (x0, y0), (x1, y1) = knots[0], knots[-1]
-    if u <= x0:
-        return u * y0 / x0
-    if u >= x1:
-        return u * y1 / x1
-    return float(np.interp(u, [k[0] for k in knots], [k[1] for k in knots]))
 
 
 # --- 1. frames ------------------------------------------------------------------------------
@@ -695,19 +631,13 @@ class PerceptionCore:
         self.params = params
         self.metric = metric
         self.far_end_ratio = params.far_end_ratio.get(backend or "", 1.0)
-        self.calibration = () if metric else params.distance_calibration.get(backend or "", ())
         scale = params.scale
         self.tracker = CarinaTracker(
             scale,
             prior_kappa=1.0 if metric else scale.ring_depth_prior_m,
             prior_sd=1e-3 if metric else scale.ring_depth_prior_sd,
         )
-        margin = params.zone3_margin_by_backend.get(backend or "", params.zones.zone3_margin_m)
-        #: The zone thresholds this backend runs with (its own Zone III margin, if it has one).
-        self.zone_params = ZoneParams.model_validate(
-            {**params.zones.model_dump(), "zone3_margin_m": margin}
-        )
-        self.zones = ZoneClassifier(self.zone_params)
+        self.zones = ZoneClassifier(params.zones)
         self._last_s: float | None = None
         #: Where Zone III was entered: (insertion, distance), and whether on a confirmed fix.
         self._zone3_entry: tuple[float | None, float, bool] | None = None
@@ -717,7 +647,7 @@ class PerceptionCore:
         beyond the placement window (with the hysteresis' margin), else None."""
         if insertion_m is None:
             return None
-        z = self.zone_params
+        z = self.params.zones
         least = self.params.carina.min_incisors_to_carina_m - insertion_m
         return least if least >= z.zone2_below_m + z.hysteresis_m else None
 
@@ -732,7 +662,7 @@ class PerceptionCore:
             return True
         if entry_s is None or insertion_m is None:
             return False
-        z = self.zone_params
+        z = self.params.zones
         return (
             entry_d + (entry_s - insertion_m) >= z.zone3_below_m + z.zone3_margin_m + z.hysteresis_m
         )
@@ -755,16 +685,11 @@ class PerceptionCore:
         carina = find_carina(depth.depth, p.carina, p.field_stop)
         if self.metric:
             u = carina.ridge_depth
-            u_far = u
         else:
             ring = ring_depth(depth.depth, p.scale)
             if not (math.isfinite(ring) and ring > 0.0):
                 return self.bad_frame("no wall ring in the depth map")
             u = carina.ridge_depth / ring
-        # the calibration is the carina ridge's; the far end has its own (far_end_ratio)
-        u_far = u
-        if carina.detected:
-            u = calibrate(u, self.calibration)
         if (
             insertion_m is not None
             and self._last_s is not None
@@ -807,7 +732,7 @@ class PerceptionCore:
             seen = True
         elif carina.detected:
             # near and unconfirmed: inside the window, Zone II (Maintain), no distance
-            z = self.zone_params
+            z = p.zones
             distance = max(frame_distance, z.zone3_below_m + z.zone3_margin_m + z.hysteresis_m)
             confidence = p.far_end_confidence
             seen = False
@@ -817,8 +742,8 @@ class PerceptionCore:
             # a saturated far field is not a measurement. Short of any adult carina by the
             # odometry (the pharynx, the upper trachea), anatomy says Zone I too.
             reach = self._anatomical_lower_bound(insertion_m)
-            far = kappa * u_far / self.far_end_ratio
-            z = self.zone_params
+            far = frame_distance / self.far_end_ratio
+            z = p.zones
             if far >= z.zone2_below_m:
                 distance, confidence = far, p.far_lumen_confidence
             elif reach is not None:

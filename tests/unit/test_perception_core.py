@@ -20,7 +20,6 @@ from bris.services.perception.core import (
     ScaleParams,
     ZoneClassifier,
     ZoneParams,
-    calibrate,
     check_frame,
     cue_for,
     find_carina,
@@ -100,22 +99,6 @@ def test_a_configured_zone_iii_margin_enters_zone_iii_early() -> None:
     zones = ZoneClassifier(ZoneParams(zone3_margin_m=0.0015))
     assert zones.raw(0.0114) is Zone.III
     assert zones.raw(0.0116) is Zone.II
-
-
-def test_a_backend_runs_with_its_own_zone_iii_margin() -> None:
-    """``tiny`` enters Zone III 2.5 mm early by default (its near-carina reading can be long);
-    the oracle and unnamed backends keep the zones' own margin (0), and a configured one."""
-    params = PerceptionParams()
-    assert PerceptionCore(params, backend="tiny").zone_params.zone3_margin_m == 0.0025
-    assert PerceptionCore(params, metric=True, backend="oracle").zone_params.zone3_margin_m == 0.0
-    tiny = PerceptionCore(params, backend="tiny").zones
-    assert tiny.raw(0.0124) is Zone.III and tiny.raw(0.0126) is Zone.II
-    custom = PerceptionParams(zones=ZoneParams(zone3_margin_m=0.0015))
-    assert PerceptionCore(custom, backend="depth-anything-base").zone_params.zone3_margin_m == (
-        0.0015
-    )
-    with pytest.raises(ValueError, match="zone3_margin_by_backend"):
-        PerceptionParams(zone3_margin_by_backend={"tiny": 0.045})  # reaches Zone II's threshold
 
 
 def test_thresholds_come_from_config() -> None:
@@ -325,68 +308,6 @@ def test_odometry_recovers_the_scale_of_a_wide_trachea() -> None:
     errors = [abs((g or 0.0) - d) for g, d in zip(got[-5:], distances[-5:], strict=True)]
     assert max(errors) < 0.001
     assert core.tracker.fit(0.25 - 0.015) is not None
-
-
-def test_calibrate_interpolates_inside_and_is_proportional_beyond_the_knots() -> None:
-    knots = ((1.0, 1.1), (2.0, 2.0), (4.0, 3.6))
-    assert calibrate(1.5, knots) == pytest.approx(1.55)
-    assert calibrate(3.0, knots) == pytest.approx(2.8)
-    assert calibrate(0.5, knots) == pytest.approx(0.55)  # the first knot's factor, 1.1
-    assert calibrate(8.0, knots) == pytest.approx(7.2)  # the last knot's factor, 0.9
-    assert calibrate(0.0, knots) == 0.0
-    assert calibrate(2.7, ()) == 2.7
-    grid = np.linspace(0.01, 10.0, 400)
-    assert np.all(np.diff([calibrate(float(u), knots) for u in grid]) > 0.0)
-
-
-@pytest.mark.parametrize(
-    "knots",
-    [
-        ((1.0, 1.0), (1.0, 2.0)),  # measured not increasing
-        ((1.0, 2.0), (2.0, 1.5)),  # true not increasing
-        ((0.0, 0.0), (1.0, 1.0)),  # not positive
-        (),
-    ],
-)
-def test_a_distance_calibration_that_is_not_monotonic_is_refused(
-    knots: tuple[tuple[float, float], ...],
-) -> None:
-    with pytest.raises(ValueError, match="distance_calibration"):
-        PerceptionParams(distance_calibration={"test": knots})
-
-
-def test_the_shipped_tiny_calibration_is_a_few_percent() -> None:
-    knots = PerceptionParams().distance_calibration["tiny"]
-    assert len(knots) >= 3
-    assert all(0.85 < t / m < 1.15 for m, t in knots)
-
-
-def test_the_distance_calibration_scales_the_named_backends_carina_only() -> None:
-    """Knots that read every carina 20 % farther: the frame's distance of backend "test" is
-    1.2 times the uncalibrated one; another backend, and the oracle, are untouched."""
-    params = PerceptionParams(distance_calibration={"test": ((1.0, 1.2), (10.0, 12.0))})
-    depth = DepthMap(airway_depth(0.025, 0.009), metric=False)
-    plain = PerceptionCore(params, backend="other").assess(depth, (SIZE, SIZE), None)
-    scaled = PerceptionCore(params, backend="test").assess(depth, (SIZE, SIZE), None)
-    assert plain.carina_distance_m is not None and scaled.carina_distance_m is not None
-    assert scaled.carina_distance_m == pytest.approx(1.2 * plain.carina_distance_m, rel=1e-6)
-    metric = DepthMap(airway_depth(0.03, 0.009), metric=True)
-    oracle = PerceptionCore(params, metric=True, backend="test").assess(metric, (SIZE, SIZE), None)
-    assert oracle.carina_distance_m == pytest.approx(0.03, abs=0.002)
-
-
-def test_the_distance_calibration_leaves_the_far_end_alone() -> None:
-    """The far end has its own ratio: a 45 mm far end is Zone II with or without knots that
-    would read it 54 mm (Zone I)."""
-    params = PerceptionParams(distance_calibration={"test": ((1.0, 1.2), (10.0, 12.0))})
-    result = PerceptionCore(params, metric=False, backend="test").assess(
-        DepthMap(np.minimum(airway_depth(0.5, 0.009), 0.045), metric=False), (SIZE, SIZE), 0.22
-    )
-    plain = PerceptionCore(PerceptionParams(), metric=False, backend="test").assess(
-        DepthMap(np.minimum(airway_depth(0.5, 0.009), 0.045), metric=False), (SIZE, SIZE), 0.22
-    )
-    assert not result.carina_detected
-    assert plain.zone is Zone.II and result.zone is Zone.II
 
 
 def test_dead_reckoning_keeps_zone_iii_inside_a_bronchus() -> None:
