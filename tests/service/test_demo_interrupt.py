@@ -158,7 +158,11 @@ def test_an_interrupt_during_start_up_stops_whatever_was_started(tmp_path: Path)
     assert "Traceback" not in stderr
     assert summary["interrupted"] is True
     assert set(summary["exit_codes"]) <= SERVICES
-    assert all(c == 0 for c in summary["exit_codes"].values())
+    # a child still importing when the stop comes has no handler yet: SIGTERM ends it by
+    # default (-15, seen under load in CI); anything else (a crash, a SIGKILL) is a failure
+    assert all(c in (0, -signal.SIGTERM) for c in summary["exit_codes"].values()), summary[
+        "exit_codes"
+    ]
     for path in sorted((Path(summary["run_dir"]) / "mcap").glob("*.mcap")):
         assert verify_report(path).ok
     assert processes(session=demo.process.pid) == []
