@@ -9,8 +9,10 @@ constraint bite at the circle's rim), the state from the model's own step. Every
 the RTI controller solves (timed: wall clock and thread CPU time); every ``ipopt_every``-th
 period IPOPT also solves the very same problem to convergence (the same state, reference,
 previous input and lumen data), started from the RTI's previous plan, shifted (the RTI's
-own warm start). Both solutions are scored by the exact objective
-(:func:`bris.services.mpc.rti.objective`); the cost gap per compared period is
+own warm start). The tendon prior is on as in the service (the scope straight along the
+lumen axis, image-up as at the rig's mount; its correction ``C`` computed by the RTI each
+period goes into IPOPT's model and the objective too). Both solutions are scored by the
+exact objective (:func:`bris.services.mpc.rti.objective`); the cost gap per compared period is
 ``(J_rti − J_ipopt) / max(J_ipopt, 1)`` (1 = one stage 1 mm off, at the default weights),
 the mean over those periods is ``cost_gap``. The latent is held at ``z = 0`` (the model's
 inputs are normalised, so 0 is the latent's centre); the timing does not depend on it.
@@ -32,11 +34,14 @@ from pathlib import Path
 import numpy as np
 
 from bris.services.dynamics.export import LATENT_DIM, ResidualMlp, random_residual_mlp
+from bris.services.mpc.core import ControllerConfig
 from bris.services.mpc.model import NumpyModel
 from bris.services.mpc.problem import Lumen, MpcConfig, Reference, lumen_stages
-from bris.services.mpc.rti import RtiSolver, objective
+from bris.services.mpc.reference import camera_rotation, tendon_sides
+from bris.services.mpc.rti import RtiSolver, TendonPrior, objective
 from bris.services.mpc.symbolic import IpoptSolver
 from bris.services.mpc.threads import single_thread_blas
+from bris.shared.output import print_figures
 
 CIRCLE_RADIUS_M = 0.004
 CIRCLE_PERIOD_S = 4.0
@@ -108,6 +113,10 @@ def run(
     centre = x[:3].copy()
     line = centre + np.linspace(-0.1, 0.1, 201)[:, None] * axis
     lumen = Lumen.from_centreline(line, np.full(len(line), LUMEN_RADIUS_M)) if lumen_on else None
+    base_up = np.array(ControllerConfig().camera_base_up)
+    sides = tendon_sides(camera_rotation(line[: len(line) // 2 + 1], base_up))
+    floor = cfg.tendon_gain_floor_m_nm
+    prior = TendonPrior(sides, floor) if floor > 0.0 else None
     u_prev = cfg.u_rest()
     guess = np.tile(u_prev, (cfg.horizon, 1))
     wall, cpu_t, wall_ip, gaps, costs_rti, costs_ip, errors = [], [], [], [], [], [], []
@@ -128,17 +137,22 @@ def run(
         )
         stages = None if lumen is None else lumen_stages(lumen, pred, cfg.limits.lumen_margin_m)
         t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
-        res = rti.solve(x, u_prev, ref, stages)
+        res = rti.solve(x, u_prev, ref, stages, prior)
         c1, t1 = time.thread_time_ns(), time.perf_counter_ns()
         wall.append((t1 - t0) / 1e6)
         cpu_t.append((c1 - c0) / 1e6)
         if k % ipopt_every == 0:
             t2 = time.perf_counter_ns()
-            ip = ipopt.solve(x, z, u_prev=u_prev, ref=ref, lumen=stages, guess=guess)
+            c = rti.correction
+            ip = ipopt.solve(x, z, u_prev=u_prev, ref=ref, lumen=stages, guess=guess, correction=c)
             wall_ip.append((time.perf_counter_ns() - t2) / 1e6)
             failures += 0 if ip.success else 1
-            j_rti = objective(numpy_model, cfg, x, res.u, u_prev=u_prev, ref=ref, lumen=stages)
-            j_ip = objective(numpy_model, cfg, x, ip.u, u_prev=u_prev, ref=ref, lumen=stages)
+            j_rti, j_ip = (
+                objective(
+                    numpy_model, cfg, x, u, u_prev=u_prev, ref=ref, lumen=stages, correction=c
+                )
+                for u in (res.u, ip.u)
+            )
             costs_rti.append(j_rti.total)
             costs_ip.append(j_ip.total)
             gaps.append((j_rti.total - j_ip.total) / max(j_ip.total, 1.0))
@@ -146,8 +160,13 @@ def run(
         # IPOPT's next guess: the RTI's shifted plan (IPOPT does not run every period)
         guess = np.vstack([res.u[1:], res.u[-1:]])
         errors.append(float(np.linalg.norm(x[:3] - ref.position_m[0])) * 1e3)
+        # the plant is the prediction model itself: the learned step, and the prior's
+        # correction where on (else the MPC would be benchmarked against a plant it
+        # contradicts by design; the simulator's closed loop is `bris mpc track`)
+        x = numpy_model.step(x, res.u[0])
+        if rti.correction is not None:
+            x = x + rti.correction @ (res.u[0] - np.clip(u_prev, cfg.u_lower(), cfg.u_upper()))
         u_prev = res.u[0]
-        x = numpy_model.step(x, u_prev)
         if k % ipopt_every == 0 and (k // ipopt_every) % 5 == 0:
             print(
                 f"step {k + 1}/{steps}: rti {wall[-1]:.2f} ms, ipopt {wall_ip[-1]:.0f} ms, "
@@ -175,6 +194,7 @@ def run(
         "steps": steps,
         "horizon": cfg.horizon,
         "lumen": lumen_on,
+        "tendon_gain_floor_m_nm": floor,
         "model": model.source,
         "cpu": cpu,
         "goals": {"rti_p99_ms": 2.0, "cost_gap": 0.05},
@@ -205,11 +225,7 @@ def main(
     text = json.dumps(result)
     if out:
         Path(out).write_text(text + "\n")
-    if as_json:
-        print(text)
-    else:
-        for key, value in result.items():
-            print(f"{key:18s} {value}")
+    print_figures(result, as_json)
     ok = result["rti_p99_ms"] <= 2.0 and result["cost_gap"] <= 0.05  # type: ignore[operator]
     print("goals met" if ok else "goals NOT met", file=sys.stderr)
     return 0

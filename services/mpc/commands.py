@@ -45,6 +45,16 @@ def _track(args: argparse.Namespace) -> int:
     )
 
 
+def _sides(args: argparse.Namespace) -> int:
+    return _call(
+        "bris.services.mpc.sides:main",
+        as_json=args.json,
+        data=args.data,
+        artifact=args.artifact,
+        every=args.every,
+    )
+
+
 def add_commands(
     sub: argparse._SubParsersAction[argparse.ArgumentParser],
     bench_sub: argparse._SubParsersAction[argparse.ArgumentParser],
@@ -118,3 +128,19 @@ def add_commands(
     )
     track.add_argument("--out", default=None, help="also write the JSON here")
     track.set_defaults(handler=_track)
+
+    sides = mpc_sub.add_parser(
+        "sides",
+        help="does the learned network know which way each tendon bends the tip? "
+        "(its one-step tendon effects on the artifact's held-out sessions)",
+        description="The learned one-step effect of each tendon, projected on that "
+        "tendon's side of the camera image (the frame estimated from the sensed backbone, "
+        "as the service does), over the artifact's held-out sessions of a dataset: the "
+        "fraction pointing the wrong way, percentiles, in contact and free. Why the MPC "
+        "has a tendon prior: docs/control.md.",
+    )
+    sides.add_argument("--data", required=True, help="dynamics dataset directory")
+    sides.add_argument("--artifact", default=None, help="dynamics artifact (default: shipped)")
+    sides.add_argument("--every", type=int, default=5, help="every N-th state (5)")
+    sides.add_argument("--json", action="store_true", help="one JSON object on stdout")
+    sides.set_defaults(handler=_sides)

@@ -47,8 +47,9 @@ from bris.services.mpc.reference import (
     camera_rotation,
     proximal_tangent,
     smooth_backbone,
+    tendon_sides,
 )
-from bris.services.mpc.rti import RtiResult, RtiSolver
+from bris.services.mpc.rti import RtiResult, RtiSolver, TendonPrior
 
 
 class ControllerConfig(BaseModel):
@@ -211,8 +212,17 @@ class MpcCore:
             ref = self.reference(self._reference, x0, backbone.value)
         lumen = self.lumen_for(x0)
         u_prev = self._u_last if self._u_last is not None else self.config.mpc.u_rest()
-        result = self._solver.solve(x0, u_prev, ref, lumen)
+        result = self._solver.solve(x0, u_prev, ref, lumen, self.tendon_prior())
         return Proposal(None, result, True)
+
+    def tendon_prior(self) -> TendonPrior | None:
+        """The tendons' sides in the rig frame now, where the floor is on and the camera
+        frame known (from :meth:`on_backbone`)."""
+        floor = self.config.mpc.tendon_gain_floor_m_nm
+        up, frame = self.proximal_up.up, self._frame_backbone
+        if floor <= 0.0 or up is None or frame is None:
+            return None
+        return TendonPrior(tendon_sides(camera_rotation(frame, up)), floor)
 
     def reference(
         self, reference: TipReferenceInput, x0: np.ndarray, backbone_m: np.ndarray

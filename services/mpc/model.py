@@ -38,6 +38,10 @@ class Linearisation:
     f: np.ndarray  # (N, 6)
     a: np.ndarray  # (N, 6, 6): ∂f/∂x
     b: np.ndarray  # (N, 6, 5): ∂f/∂u
+    #: (6, 5): ∂x[k+1]/∂u[k−1], the same at every stage k ≥ 1, where a step also depends
+    #: on the input before (the tendon prior's correction; None: none). Stage 0's input
+    #: before is u_prev, a constant.
+    b_prev: np.ndarray | None = None
 
 
 class NumpyModel:

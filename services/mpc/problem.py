@@ -81,6 +81,11 @@ class MpcConfig(BaseModel):
         "added to every predicted step (0 = off)",
     )
     disturbance_max_m: float = Field(default=0.0005, gt=0.0, le=0.01, description="per step")
+    #: The learned model's tendon effect points the wrong way in ≈ 40 % of its validation
+    #: states (projected on each tendon's side of the image, docs/control.md "Input prior"):
+    #: where the camera frame is known, each tendon's one-step effect along its own side is
+    #: raised to at least this (m of tip travel per N·m, per step; 0 = off).
+    tendon_gain_floor_m_nm: float = Field(default=0.008, ge=0.0, le=0.05)
 
     def u_lower(self) -> np.ndarray:
         return np.array([0.0, 0.0, 0.0, 0.0, -self.limits.insertion_max_m_s])

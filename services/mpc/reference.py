@@ -206,6 +206,14 @@ def camera_rotation(
     return np.column_stack([right, down, forward])
 
 
+def tendon_sides(rotation: np.ndarray) -> np.ndarray:
+    """``(4, 3)``: each tendon's side of the image (0..3 = up, right, down, left; the
+    schema's order) as a rig-frame unit vector, from :func:`camera_rotation`'s ``R``: the
+    way pulling that tendon bends the tip."""
+    right, down = rotation[:, 0], rotation[:, 1]
+    return np.stack([-down, right, down, -right])
+
+
 @dataclass
 class ReferenceTracker:
     """Turns each period's TipReference into a :class:`Reference` over the horizon."""

@@ -49,10 +49,12 @@ def objective(
     u_prev: np.ndarray,
     ref: Reference,
     lumen: LumenStages | None,
+    correction: np.ndarray | None = None,
 ) -> Objective:
-    """The cost of ``u`` ``(N, 5)`` under the nonlinear model (slacks at their optimum)."""
+    """The cost of ``u`` ``(N, 5)`` under the nonlinear model (slacks at their optimum),
+    with a :class:`TendonPrior`'s ``correction`` where given."""
     w = config.weights
-    xs = model.rollout(x0, u)
+    xs = rollout(model, x0, u, np.clip(u_prev, config.u_lower(), config.u_upper()), correction)
     sw = config.stage_weights()
     ep = (xs[1:, :3] - ref.position_m) / w.position_m
     ev = (xs[1:, 3:] - ref.velocity_m_s) / w.velocity_m_s
@@ -73,6 +75,64 @@ def objective(
 def _penalty(y: np.ndarray, config: MpcConfig) -> float:
     w = config.weights
     return float(w.slack_quadratic * (y * y).sum())
+
+
+@dataclass(frozen=True)
+class TendonPrior:
+    """What the mechanism says, for one solve: pulling tendon k bends the tip toward its
+    side of the camera image (``sides`` (4, 3), rig frame; :func:`.reference.tendon_sides`).
+
+    A tendon-driven section is close to quasi-static: a change of torque moves the tip by
+    about a fixed amount (a bend), it does not set it moving. The prediction model of both
+    solvers is ``x[k+1] = f(x[k], z, u[k]) + C (u[k] − u[k−1])`` (``u[−1]`` = the input in
+    force), with :meth:`correction` ``C`` (6, 5) held over the horizon like ``z``: each
+    tendon's one-step effect along its side raised to at least ``floor_m_nm`` (m per N·m)
+    at the current state. The velocity rows move with the position rows (the state's
+    velocity is a finite difference, ``v⁺ = (p⁺ − p) / dt``). A learned effect already
+    strong enough on its side is left as it is (C's column 0), cross-terms included.
+    """
+
+    sides: np.ndarray
+    floor_m_nm: float
+
+    def correction(self, b: np.ndarray, dt_s: float) -> np.ndarray:
+        """``C`` from the learned ``∂f/∂u`` ``b`` (6, 5) at the current state."""
+        tendons = self.sides.shape[0]
+        along = (b[:3, :tendons] * self.sides.T).sum(axis=0)
+        lift = np.maximum(self.floor_m_nm - along, 0.0)
+        c = np.zeros_like(b)
+        c[:3, :tendons] = lift[None, :] * self.sides.T
+        c[3:, :tendons] = c[:3, :tendons] / dt_s
+        return c
+
+
+def previous_inputs(u: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
+    """``u[k−1]`` for k = 0..N−1, ``u[−1]`` = ``u_prev``."""
+    return np.vstack([u_prev[None, :], u[:-1]])
+
+
+def corrected(
+    lin: Linearisation, c: np.ndarray, u_bar: np.ndarray, u_prev: np.ndarray
+) -> Linearisation:
+    """The linearisation of ``f(x[k], u[k]) + C (u[k] − u[k−1])`` from that of ``f``."""
+    du = u_bar.copy()
+    du[0] -= u_prev
+    du[1:] -= u_bar[:-1]
+    return Linearisation(f=lin.f + du @ c.T, a=lin.a, b=lin.b + c, b_prev=-c)
+
+
+def rollout(
+    model: NumpyModel, x0: np.ndarray, u: np.ndarray, u_prev: np.ndarray, c: np.ndarray | None
+) -> np.ndarray:
+    """States ``(N + 1, 6)`` of the prediction model (``c`` None: the learned one alone)."""
+    if c is None:
+        return model.rollout(x0, u)
+    xs = np.empty((len(u) + 1, STATE_DIM))
+    xs[0] = x0
+    before = previous_inputs(u, u_prev)
+    for k in range(len(u)):
+        xs[k + 1] = model.step(xs[k], u[k]) + c @ (u[k] - before[k])
+    return xs
 
 
 @dataclass(frozen=True)
@@ -107,6 +167,8 @@ class RtiSolver:
         self._u: np.ndarray | None = None
         self._x: np.ndarray | None = None
         self._d = np.zeros(STATE_DIM)
+        #: the last solve's :class:`TendonPrior` correction ``C`` (None: no prior)
+        self.correction: np.ndarray | None = None
 
     def reset(self) -> None:
         self._u = None
@@ -154,6 +216,7 @@ class RtiSolver:
         u_prev: np.ndarray,
         ref: Reference,
         lumen: LumenStages | None = None,
+        prior: TendonPrior | None = None,
     ) -> RtiResult:
         cfg = self.config
         n, nu = cfg.horizon, INPUT_DIM
@@ -161,8 +224,12 @@ class RtiSolver:
         self._update_disturbance(x0)
         x_bar, u_bar = self.warm_start(x0, u_prev)
         lin = self.model.linearise(x_bar[:-1], u_bar)
+        # C at the measured state (and the first planned input): stage 0 of the batch
+        self.correction = None if prior is None else prior.correction(lin.b[0], cfg.dt_s)
+        if self.correction is not None:
+            lin = corrected(lin, self.correction, u_bar, u_prev)
         if self.config.disturbance_gain > 0.0:  # x[k+1] = f(x[k], z, u[k]) + d
-            lin = Linearisation(f=lin.f + self._d, a=lin.a, b=lin.b)
+            lin = Linearisation(f=lin.f + self._d, a=lin.a, b=lin.b, b_prev=lin.b_prev)
         qp = self._qp.build(lin, x0, x_bar=x_bar, u_bar=u_bar, u_prev=u_prev, ref=ref, lumen=lumen)
         y, fval, status, info = daqp.solve(qp.h, qp.f, qp.a, qp.upper, qp.lower)
         iterations = int(info.get("iterations", 0)) if isinstance(info, dict) else 0
@@ -266,6 +333,8 @@ class QpBuilder:
             c[k] = lin.f[k] + lin.a[k] @ (c[k - 1] - x_bar[k])
             g[k, :, : k * nu] = lin.a[k] @ g[k - 1, :, : k * nu]
             g[k, :, k * nu : (k + 1) * nu] = lin.b[k]
+            if lin.b_prev is not None:
+                g[k, :, (k - 1) * nu : k * nu] += lin.b_prev
         g2 = g.reshape(n * nx, nuu) * self.u_scale[None, :]
         x_ref = np.hstack([ref.position_m, ref.velocity_m_s]).reshape(-1)
         r_track = (c.reshape(-1) - x_ref) * self.rows_scale

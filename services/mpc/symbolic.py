@@ -81,6 +81,7 @@ class IpoptSolver:
         c_l = ca.MX.sym("c_l", 3, n)
         t_l = ca.MX.sym("t_l", 3, n)
         r_l = ca.MX.sym("r_l", n)
+        c_prior = ca.MX.sym("c_prior", STATE_DIM, nu)  # TendonPrior's C (0: none)
         stage_w = cfg.stage_weights()
         u_rest, u_sigma, du_sigma = cfg.u_rest(), cfg.u_sigma(), cfg.du_sigma()
         vmax = cfg.limits.tip_speed_m_s
@@ -94,7 +95,8 @@ class IpoptSolver:
             uk = u[:, k]
             before = u_prev if k == 0 else u[:, k - 1]
             x = xs[:, k]
-            g.append(f(x0 if k == 0 else xs[:, k - 1], z, uk) - x)
+            step = f(x0 if k == 0 else xs[:, k - 1], z, uk) + ca.mtimes(c_prior, uk - before)
+            g.append(step - x)
             lbg += [0.0] * STATE_DIM
             ubg += [0.0] * STATE_DIM
             ep = (x[:3] - p_ref[:, k]) / w.position_m
@@ -121,7 +123,15 @@ class IpoptSolver:
             lbg.append(-ca.inf)
             ubg.append(0.0)
         params = ca.vertcat(
-            x0, z, u_prev, ca.vec(p_ref), ca.vec(v_ref), ca.vec(c_l), ca.vec(t_l), r_l
+            x0,
+            z,
+            u_prev,
+            ca.vec(p_ref),
+            ca.vec(v_ref),
+            ca.vec(c_l),
+            ca.vec(t_l),
+            r_l,
+            ca.vec(c_prior),
         )
         dec = ca.vertcat(ca.vec(u), s_l, s_v, ca.vec(xs))
         self._model = f
@@ -152,8 +162,10 @@ class IpoptSolver:
         ref: Reference,
         lumen: LumenStages | None,
         guess: np.ndarray,
+        correction: np.ndarray | None = None,
     ) -> IpoptResult:
-        """Solve from the input sequence ``guess`` ``(N, 5)``."""
+        """Solve from the input sequence ``guess`` ``(N, 5)``; ``correction``: a
+        :class:`~bris.services.mpc.rti.TendonPrior`'s ``C`` in the model (None: none)."""
         n = self._n
         cfg = self.config
         u_prev = np.clip(u_prev, cfg.u_lower(), cfg.u_upper())
@@ -173,12 +185,18 @@ class IpoptSolver:
                 c.reshape(-1),
                 t.reshape(-1),
                 r,
+                (np.zeros((STATE_DIM, INPUT_DIM)) if correction is None else correction).reshape(
+                    -1, order="F"
+                ),  # ca.vec stacks columns
             ]
         )
         u_init = np.clip(guess, cfg.u_lower(), cfg.u_upper())
         states = [x0]
         for k in range(n):  # roll the guess out: a feasible start for the states
-            states.append(np.array(self._model(states[-1], z, u_init[k])).reshape(-1))
+            x_next = np.array(self._model(states[-1], z, u_init[k])).reshape(-1)
+            if correction is not None:
+                x_next = x_next + correction @ (u_init[k] - (u_prev if k == 0 else u_init[k - 1]))
+            states.append(x_next)
         x_init = np.concatenate([u_init.reshape(-1), np.zeros(2 * n), np.concatenate(states[1:])])
         args: dict[str, Any] = {
             "x0": x_init,

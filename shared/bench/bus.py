@@ -23,6 +23,7 @@ from bris.shared.bench.bus_receiver import RAW_NAME, STAMP
 from bris.shared.bench.stats import percentile_us
 from bris.shared.bus import Bus, ZenohSettings, ZenohTransport
 from bris.shared.launch import LOOPBACK, free_tcp_port
+from bris.shared.output import print_figures
 
 RIG = "bench"
 PAIRS_PER_S = 200  # one typed + one raw sample per tick: 4x the backbone's 50 Hz
@@ -109,9 +110,5 @@ def main(as_json: bool, seconds: float | None) -> int:
         f"bris bench bus: {seconds:.0f} s of typed+raw pairs at {PAIRS_PER_S} Hz", file=sys.stderr
     )
     figures = run(seconds)
-    if as_json:
-        print(json.dumps(figures))
-    else:
-        for key, value in figures.items():
-            print(f"{key:14s} {value}")
+    print_figures(figures, as_json)
     return 0

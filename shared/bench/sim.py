@@ -22,7 +22,6 @@ were not shared.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import sys
@@ -35,6 +34,7 @@ from bris.services.sim.airway import load_spec
 from bris.services.sim.render_thread import RenderWorker
 from bris.services.sim.sensors import ShapeSensor, endoscope_image
 from bris.services.sim.world import Camera, CentrelineAutopilot, RenderState, SimWorld
+from bris.shared.output import print_figures
 
 DEFAULT_SECONDS = 8.0
 RENDER_SIZE_PX = 256
@@ -197,9 +197,5 @@ def main(as_json: bool, seconds: float | None) -> int:
         print("bris bench sim: --seconds must be > 0", file=sys.stderr)
         return 2
     figures = run(seconds)
-    if as_json:
-        print(json.dumps(figures))
-    else:
-        for key, value in figures.items():
-            print(f"{key:28s} {value}")
+    print_figures(figures, as_json)
     return 0

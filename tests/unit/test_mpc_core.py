@@ -23,7 +23,10 @@ from bris.services.mpc.reference import (
     camera_rotation,
     proximal_tangent,
     smooth_backbone,
+    tendon_sides,
 )
+from bris.services.sim.airway import load_spec
+from bris.services.sim.world import SimWorld
 from bris.services.synthetic.core import backbone_points, tip_state
 
 PERIOD_NS = 20_000_000
@@ -159,6 +162,44 @@ def test_camera_rotation_of_a_straight_scope_and_the_teleop_convention() -> None
     np.testing.assert_allclose(np.linalg.det(rot), 1.0)
     # hat up in teleop: camera velocity (0, −s, 0) → the tip moves image-up in the rig
     np.testing.assert_allclose(rot @ np.array([0.0, -0.005, 0.0]), [0.0, 0.0, -0.005])
+
+
+def test_tendon_sides_of_a_straight_scope_follow_the_image() -> None:
+    pts = np.column_stack([np.linspace(0.11, 0.01, 48), np.zeros(48), np.zeros(48)])
+    rot = camera_rotation(pts, np.array([0.0, 0.0, -1.0]))
+    sides = tendon_sides(rot)
+    np.testing.assert_allclose(sides[0], [0.0, 0.0, -1.0], atol=1e-12)  # up: image-up
+    np.testing.assert_allclose(sides[1], rot[:, 0], atol=1e-12)  # right: image-right
+    np.testing.assert_allclose(sides[2], -sides[0], atol=1e-12)
+    np.testing.assert_allclose(sides[3], -sides[1], atol=1e-12)
+    np.testing.assert_allclose(sides @ rot[:, 2], 0.0, atol=1e-12)  # all across the scope
+
+
+def test_the_tendon_prior_points_where_the_simulated_tendons_pull() -> None:
+    """In the simulator, bent by its right tendon: the sides the core infers from the
+    backbone are the camera's image directions (the mechanism: tendon k bends the tip
+    toward side k, tests/unit/test_sim_world.py)."""
+    world = SimWorld(load_spec("standard"), seed=3)
+    try:
+        world.set_torque_enabled(1, True)
+        world.set_goal_current(1, 0.08)
+        core = MpcCore(ControllerConfig(), _model())
+        for _ in range(30):
+            world.step(10)
+            core.on_backbone(world.backbone_m(), 0)
+        tip = world.tip_state()
+        prior = core.tendon_prior()
+        assert prior is not None
+        assert prior.floor_m_nm == ControllerConfig().mpc.tendon_gain_floor_m_nm > 0.0
+        truth = np.stack([tip.image_up, tip.image_right, -tip.image_up, -tip.image_right])
+        cosines = np.einsum("ki,ki->k", prior.sides, truth)
+        assert np.all(cosines > math.cos(math.radians(10.0)))
+    finally:
+        world.close()
+    off = ControllerConfig.model_validate({"mpc": {"tendon_gain_floor_m_nm": 0.0}})
+    quiet = MpcCore(off, _model())
+    quiet.on_backbone(backbone_points(0.0), 0)
+    assert quiet.tendon_prior() is None
 
 
 def test_velocity_reference_integrates_and_is_leashed() -> None:

@@ -3,15 +3,16 @@
 from __future__ import annotations
 
 import dataclasses
+from typing import cast
 
 import casadi as ca
 import numpy as np
 import pytest
 
 from bris.services.dynamics.export import ResidualMlp, random_residual_mlp
-from bris.services.mpc.model import NumpyModel
+from bris.services.mpc.model import Linearisation, NumpyModel
 from bris.services.mpc.problem import Lumen, MpcConfig, Reference, lumen_stages
-from bris.services.mpc.rti import RtiSolver, objective
+from bris.services.mpc.rti import RtiSolver, TendonPrior, corrected, objective, rollout
 from bris.services.mpc.symbolic import casadi_step
 
 
@@ -154,7 +155,10 @@ def test_disturbance_estimate_removes_a_model_bias() -> None:
     assert closed_loop(0.3) < 0.8 * closed_loop(0.0)
 
 
-def test_ipopt_solves_the_same_problem_and_is_no_worse_than_one_rti_step() -> None:
+@pytest.mark.parametrize("with_prior", [False, True])
+def test_ipopt_solves_the_same_problem_and_is_no_worse_than_one_rti_step(
+    with_prior: bool,
+) -> None:
     from bris.services.mpc.symbolic import IpoptSolver
 
     cfg = MpcConfig()
@@ -167,14 +171,106 @@ def test_ipopt_solves_the_same_problem_and_is_no_worse_than_one_rti_step() -> No
     ref = _offset_reference(cfg, np.array([0.0, 0.005, 0.001]))
     stages = lumen_stages(lumen, np.tile(x0[:3], (cfg.horizon, 1)), cfg.limits.lumen_margin_m)
     u_prev = cfg.u_rest()
-    rti = RtiSolver(model, cfg).solve(x0, u_prev, ref, stages)
+    solver = RtiSolver(model, cfg)
+    prior = TendonPrior(_sides(), 0.005) if with_prior else None
+    rti = solver.solve(x0, u_prev, ref, stages, prior)
+    c = solver.correction
+    assert (c is not None and np.abs(c).max() > 0.0) == with_prior
+    guess = np.tile(u_prev, (10, 1))
     ipopt = IpoptSolver(mlp, cfg).solve(
-        x0, np.zeros(16), u_prev=u_prev, ref=ref, lumen=stages, guess=np.tile(u_prev, (10, 1))
+        x0, np.zeros(16), u_prev=u_prev, ref=ref, lumen=stages, guess=guess, correction=c
     )
     assert ipopt.success
-    exact = objective(model, cfg, x0, ipopt.u, u_prev=u_prev, ref=ref, lumen=stages)
+    exact = objective(model, cfg, x0, ipopt.u, u_prev=u_prev, ref=ref, lumen=stages, correction=c)
     # the exact objective (slacks at their optimum) is IPOPT's objective at its solution
     assert exact.total == pytest.approx(ipopt.cost, rel=1e-4, abs=1e-6)
-    j_rti = objective(model, cfg, x0, rti.u, u_prev=u_prev, ref=ref, lumen=stages).total
+    j_rti = objective(
+        model, cfg, x0, rti.u, u_prev=u_prev, ref=ref, lumen=stages, correction=c
+    ).total
     assert ipopt.cost <= j_rti + 1e-6
     assert exact.slack > 0.0  # the reference leaves the lumen: the soft constraint acts
+
+
+def _sides() -> np.ndarray:
+    """Tendons 0..3 on the rig's −z, +y, +z, −y (a scope along +x)."""
+    return np.array([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+
+
+def test_tendon_prior_raises_weak_or_wrong_effects_to_the_floor_and_keeps_the_rest() -> None:
+    cfg = MpcConfig()
+    model = _model(_mlp())
+    rng = np.random.default_rng(4)
+    x = rng.normal(scale=0.005, size=(cfg.horizon, 6))
+    u_bar = np.abs(rng.normal(scale=0.05, size=(cfg.horizon, 5)))
+    u_prev = u_bar[0].copy()
+    lin = model.linearise(x, u_bar)
+    sides = _sides()
+    along = sides @ lin.b[0, :3, :4]  # (4, 4): row i = side i; the diagonal counts
+    along = np.diag(along)
+    floor = float(np.median(along))  # some tendons above it, some below
+    assert (along > floor).any() and (along < floor).any()
+    c = TendonPrior(sides, floor).correction(lin.b[0], cfg.dt_s)
+    after = np.diag(sides @ (lin.b[0, :3, :4] + c[:3, :4]))
+    np.testing.assert_allclose(after, np.maximum(along, floor), atol=1e-12)
+    np.testing.assert_array_equal(c[:, :4][:, along >= floor], 0.0)  # strong: untouched
+    np.testing.assert_allclose(c[3:], c[:3] / cfg.dt_s)  # v⁺ = Δp / dt
+    assert np.all(c[:, 4] == 0.0)  # the insertion input is not a tendon
+    out = corrected(lin, c, u_bar, u_prev)
+    np.testing.assert_allclose(out.b, lin.b + c[None])
+    np.testing.assert_allclose(out.a, lin.a)
+    # x[k+1] = f(x[k], u[k]) + C (u[k] − u[k−1]): a bend per change of torque
+    assert out.b_prev is not None  # ∂x[k+1]/∂u[k−1] (k ≥ 1; u[−1] = u_prev is no variable)
+    np.testing.assert_allclose(out.b_prev, -c)
+    before = np.vstack([u_prev, u_bar[:-1]])
+    np.testing.assert_allclose(out.f, lin.f + (u_bar - before) @ c.T, atol=1e-15)
+    np.testing.assert_allclose(out.f[0], lin.f[0], atol=1e-15)  # u_bar[0] = u_prev here
+    xs = rollout(model, x[0], u_bar, u_prev, c)
+    for k in range(cfg.horizon):
+        expected = model.step(xs[k], u_bar[k]) + c @ (u_bar[k] - before[k])
+        np.testing.assert_allclose(xs[k + 1], expected)
+
+
+class _Coasting:
+    """A model whose tendons do nothing: the tip coasts, ``p⁺ = p + v dt``, ``v⁺ = v``."""
+
+    def __init__(self, dt_s: float) -> None:
+        self.a = np.eye(6)
+        self.a[:3, 3:] = dt_s * np.eye(3)
+
+    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        out: np.ndarray = x @ self.a.T
+        return out
+
+    def rollout(self, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
+        xs = [x0]
+        for _ in u:
+            xs.append(self.step(xs[-1], u[0]))
+        return np.array(xs)
+
+    def linearise(self, x: np.ndarray, u: np.ndarray) -> Linearisation:
+        n = len(x)
+        return Linearisation(self.step(x, u), np.tile(self.a, (n, 1, 1)), np.zeros((n, 6, 5)))
+
+
+def test_with_the_prior_a_tendon_blind_model_pulls_the_one_on_the_reference_side() -> None:
+    cfg = MpcConfig()
+    model = cast(NumpyModel, _Coasting(cfg.dt_s))
+    x0, u_prev = np.zeros(6), cfg.u_rest()
+    sides = _sides()
+    ref = _offset_reference(cfg, 0.002 * sides[1])
+    without = RtiSolver(model, cfg).solve(x0, u_prev, ref)
+    np.testing.assert_allclose(without.u[:, :4], np.tile(u_prev[:4], (cfg.horizon, 1)), atol=1e-9)
+    prior = TendonPrior(sides, 0.012)
+    solver_prior = RtiSolver(model, cfg)
+    plan = solver_prior.solve(x0, u_prev, ref, prior=prior)
+    first = plan.u[0]
+    assert plan.solved
+    assert first[1] > u_prev[1] + 1e-4  # the tendon on the reference's side pulls
+    assert first[1] > max(first[0], first[2], first[3])
+    assert first[3] <= u_prev[3] + 1e-9  # its antagonist does not
+    # and the plan moves the tip toward the reference
+    assert plan.predicted[-1, :3] @ sides[1] > 0.0005
+    # the model is linear: the QP's condensed prediction (b_prev included) is exact
+    assert solver_prior.correction is not None
+    exact = rollout(model, x0, plan.u, u_prev, solver_prior.correction)
+    np.testing.assert_allclose(plan.predicted, exact, atol=1e-12)
