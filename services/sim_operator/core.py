@@ -60,6 +60,9 @@ class OperatorProfile(BaseModel):
     late_release_p: float = Field(default=0.1, ge=0.0, le=1.0, description="hat held a step late")
     advance_stick: float = Field(default=0.8, gt=0.0, le=1.0, description="far from target")
     approach_stick: float = Field(default=0.3, gt=0.0, le=1.0, description="near the target")
+    #: just beyond the target window on a Maintain cue: creep on (the operator once held
+    #: still here, and a trial waited 180 s at 28 mm for a target of 20 ± 4 mm)
+    creep_stick: float = Field(default=0.15, gt=0.0, le=1.0, description="nearly on target")
     slow_down_m: float = Field(default=0.03, gt=0.0, description="beyond the target: slow down")
     withdraw_stick: float = Field(default=0.4, gt=0.0, le=1.0)
     lost_view_stick: float = Field(default=0.25, gt=0.0, le=1.0, description="backing off")
@@ -330,7 +333,7 @@ class SimulatedOperator:
             return -p.approach_stick, hat, False, False
         forward = p.advance_stick if error > p.slow_down_m else p.approach_stick
         if seen.cue is Cue.MAINTAIN and error <= p.target_tolerance_m * 2:
-            forward = 0.0
+            forward = p.creep_stick
         return forward, hat, False, False
 
     def _act(

@@ -112,6 +112,11 @@ def test_navigation_advances_slows_and_reports_the_target() -> None:
     far = run.hold(allowing(Phase.NAVIGATION, cue=Cue.ADVANCE, carina_distance_m=0.09), 0.2)
     near = run.hold(allowing(Phase.NAVIGATION, cue=Cue.ADVANCE, carina_distance_m=0.035), 0.2)
     assert far[-1].axes[1] > near[-1].axes[1] > 0
+    # just beyond the window on Maintain: it creeps on, it does not wait there
+    beyond = allowing(Phase.NAVIGATION, cue=Cue.MAINTAIN, carina_distance_m=0.027, zone=Zone.II)
+    creeping = run.hold(beyond, 0.2)
+    assert 0 < creeping[-1].axes[1] < near[-1].axes[1]
+    assert requests(creeping) == []
     on = allowing(Phase.NAVIGATION, cue=Cue.MAINTAIN, carina_distance_m=0.021, zone=Zone.II)
     out = run.hold(on, 1.0)
     assert all(a.axes[1] == 0.0 for a in out)
