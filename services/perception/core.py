@@ -24,7 +24,12 @@ No bus, no clock, no threads. The steps, each a function or a small class tested
    coordinates ``S = s + kappa * u`` is the same for every frame; a weighted least-squares fit
    of (kappa, S) over the frames (a prior on kappa from the nominal tracheal diameter until
    the FOB has travelled ``min_travel_m``) gives the distance ``D = S - s`` by dead reckoning,
-   also where the carina is out of view (inside a bronchus).
+   also where the carina is out of view (inside a bronchus). A relative backend's carina
+   reading ``u`` first goes through that backend's calibration (:func:`calibrate`, knots
+   fitted on development frames): a network's depth is not exactly proportional to the true
+   one, and fitting the odometry over a reading that bends with the distance bends the dead
+   reckoning (it read 1.5 mm short 6-18 mm from the carina). The far end, used without the
+   carina, is not calibrated (its own ratio): the zone there is as before.
 6. :class:`ZoneClassifier` - zone from the distance with the configured thresholds and
    hysteresis: a move toward the carina (I → II → III) happens at the threshold (never
    late), a move back needs ``hysteresis_m`` beyond it, and Zone III is left only when the
@@ -41,6 +46,7 @@ No bus, no clock, no threads. The steps, each a function or a small class tested
 from __future__ import annotations
 
 import functools
+import itertools
 import math
 from dataclasses import dataclass, field, replace
 
@@ -60,6 +66,21 @@ from bris.services.perception.backends import DepthMap, field_stop_mask
 
 #: Depth maps are analysed at this size (square): the ridge stays a few pixels wide at 5 cm.
 WORK_PX = 128
+#: The shipped ``tiny`` weights' calibration of the carina's ring-normalised reading ``u``:
+#: knots (as measured, as it should read = true distance / true ring depth), fitted by least
+#: squares on 525 carina detections 3-45 mm from the carina in the 31 development sequences
+#: (docs/perception.md). **Re-fit it with new weights** (as ``far_end_ratio``).
+TINY_DISTANCE_CALIBRATION: tuple[tuple[float, float], ...] = (
+    (0.5, 0.498),
+    (1.0, 1.062),
+    (1.5, 1.631),
+    (2.0, 2.182),
+    (2.5, 2.639),
+    (3.0, 3.033),
+    (3.5, 3.546),
+    (4.0, 3.988),
+    (5.0, 4.856),
+)
 
 
 class _Params(BaseModel):
@@ -83,10 +104,9 @@ class ZoneParams(_Params):
     zone3_below_m: float = Field(default=ZONE_III_BELOW_M, gt=0.0, le=0.05)
     zone2_below_m: float = Field(default=ZONE_II_BELOW_M, gt=0.0, le=0.2)
     #: Zone III may be entered this much early: a safety bias against calling a true Zone III
-    #: frame Zone II. Off by default: on the development airways the tiny backend's
-    #: distance near the carina reads 1-3 mm short (a bias toward Zone III already), no
-    #: Zone III frame was called II without it, and 1.5 mm cost 8 correct Zone II frames of 813
-    #: (docs/perception.md). Set it for a backend that reads long near the carina.
+    #: frame Zone II, for a backend whose distance near the carina can read long. 0 here (the
+    #: oracle's); a backend named in ``PerceptionParams.zone3_margin_by_backend`` runs with
+    #: its own instead (``tiny``: 0.8 mm; docs/perception.md).
     zone3_margin_m: float = Field(default=0.0, ge=0.0, le=0.01)
     hysteresis_m: float = Field(default=0.002, ge=0.0, le=0.02)
 
@@ -125,6 +145,13 @@ class ScaleParams(_Params):
     #: Only frames whose carina estimate is nearer than this feed the fit (far ones are noisy).
     fit_below_m: float = Field(default=0.07, gt=0.0, le=0.5)
     max_samples: int = Field(default=400, ge=10, le=10_000)
+    #: One sample per this much insertion (bins on a fixed grid): a frame in the bin of an
+    #: earlier sample replaces it. Held still (the FOB held while the ET tube is railroaded
+    #: into the view), a stream of frames at one insertion would otherwise outweigh the whole
+    #: approach and drag the fit with whatever the view shows (a trial read 23 → 8 mm, truth
+    #: 27 mm, and withdrew: docs/perception.md); the approach's frames, spread over the
+    #: travel, are what fix the carina.
+    sample_spacing_m: float = Field(default=0.0005, ge=0.0, le=0.01)
     #: One frame's carina-position error, m: weighs the prior against the frames.
     measurement_sd_m: float = Field(default=0.0015, gt=0.0, le=0.1)
     #: ... plus this fraction of the distance (a relative depth's error grows with it).
@@ -183,9 +210,29 @@ class PerceptionParams(_Params):
     #: distance in the zone logic (hysteresis included): Zone I beyond the window, Zone II
     #: inside it - never Zone III, and no distance is reported. Backends not named: 1.
     far_end_ratio: dict[str, float] = Field(default_factory=lambda: {"tiny": 1.10})
+    #: Per backend, the carina's ring-normalised reading ``u`` as measured → as it should read:
+    #: knots ``(measured, true)``, both strictly increasing and positive, interpolated
+    #: linearly inside and proportionally (through 0) beyond the ends (:func:`calibrate`). The
+    #: ``tiny`` network reads the carina 6-9 % short 5-20 mm from it and 1-3 % long at
+    #: 30-40 mm. Applied to a detected carina only; backends not named: the identity.
+    distance_calibration: dict[str, tuple[tuple[float, float], ...]] = Field(
+        default_factory=lambda: {"tiny": TINY_DISTANCE_CALIBRATION}
+    )
+    #: Per backend, the Zone III margin (``zones.zone3_margin_m``) it runs with instead of the
+    #: zones' own: a safety bias sized to the backend's near-carina error. ``tiny``: 0.8 mm,
+    #: the least that left no development Zone III frame called II off the threshold itself
+    #: with the calibration above (two at 0, reading 0.4 and 0.8 mm long; docs/perception.md).
+    zone3_margin_by_backend: dict[str, float] = Field(default_factory=lambda: {"tiny": 0.0008})
     #: A far end nearer than this (after the ratio) is no lumen (a wall, a bend): unknown.
     far_end_min_m: float = Field(default=0.025, ge=0.0, le=0.2)
     far_end_confidence: float = Field(default=0.4, ge=0.0, le=1.0)
+    #: While the insertion axis stays within this of where the surest recent carina distance
+    #: was measured, that distance (dead-reckoned on the odometry) and its confidence stand
+    #: when a frame shows the carina less surely or not at all: railroading turns the held
+    #: FOB's view (55° in 10 s, standard seed 6) and the ET tube, which advances only on a
+    #: confident Zone II, was refused for the rest of the trial (without a confirmed fit,
+    #: which the tracker would dead-reckon on anyway).
+    hold_fix_within_m: float = Field(default=0.001, ge=0.0, le=0.01)
     cue_table: dict[Zone, Cue] = Field(
         default_factory=lambda: {
             Zone.I: Cue.ADVANCE,
@@ -202,7 +249,37 @@ class PerceptionParams(_Params):
             raise ValueError(f"cue_table lacks {sorted(z.value for z in missing)}")
         if self.cue_table[Zone.UNKNOWN] is Cue.ADVANCE:
             raise ValueError("cue_table: an unknown zone can never mean Advance")
+        for name, margin in self.zone3_margin_by_backend.items():
+            try:
+                ZoneParams.model_validate({**self.zones.model_dump(), "zone3_margin_m": margin})
+            except ValueError as exc:
+                raise ValueError(f"zone3_margin_by_backend[{name!r}]: {exc}") from None
+        for name, knots in self.distance_calibration.items():
+            measured = [k[0] for k in knots]
+            true = [k[1] for k in knots]
+            if not knots or min(measured + true) <= 0.0:
+                raise ValueError(f"distance_calibration[{name!r}]: knots must be positive")
+            if any(b <= a for a, b in itertools.pairwise(measured)) or any(
+                b <= a for a, b in itertools.pairwise(true)
+            ):
+                raise ValueError(
+                    f"distance_calibration[{name!r}]: knots must increase in both coordinates"
+                )
         return self
+
+
+def calibrate(u: float, knots: tuple[tuple[float, float], ...]) -> float:
+    """``u`` through the calibration ``knots`` (``PerceptionParams.distance_calibration``):
+    piecewise linear inside, proportional beyond the ends (0 stays 0, and it stays
+    monotonic); the identity with no knots."""
+    if not knots or not math.isfinite(u):
+        return u
+    (x0, y0), (x1, y1) = knots[0], knots[-1]
+    if u <= x0:
+        return u * y0 / x0
+    if u >= x1:
+        return u * y1 / x1
+    return float(np.interp(u, [k[0] for k in knots], [k[1] for k in knots]))
 
 
 # --- 1. frames ------------------------------------------------------------------------------
@@ -458,7 +535,12 @@ class CarinaTracker:
             self.reset()  # an unconfirmed anchor gives way to the new evidence
         # a relative depth's error grows with the distance: far frames count less
         sd, rel = self.params.measurement_sd_m, self.params.relative_sd
-        self.samples.append((s_m, u, weight * sd**2 / (sd**2 + (rel * distance) ** 2)))
+        sample = (s_m, u, weight * sd**2 / (sd**2 + (rel * distance) ** 2))
+        spacing = self.params.sample_spacing_m
+        if spacing > 0.0:  # one per bin of insertion: the newest view of a spot replaces the old
+            spot = round(s_m / spacing)
+            self.samples = [x for x in self.samples if round(x[0] / spacing) != spot]
+        self.samples.append(sample)
         if len(self.samples) > self.params.max_samples:
             del self.samples[0]
         # kept, so a wall held against the tip stays rejected while it stays put
@@ -631,23 +713,32 @@ class PerceptionCore:
         self.params = params
         self.metric = metric
         self.far_end_ratio = params.far_end_ratio.get(backend or "", 1.0)
+        self.calibration = () if metric else params.distance_calibration.get(backend or "", ())
         scale = params.scale
         self.tracker = CarinaTracker(
             scale,
             prior_kappa=1.0 if metric else scale.ring_depth_prior_m,
             prior_sd=1e-3 if metric else scale.ring_depth_prior_sd,
         )
-        self.zones = ZoneClassifier(params.zones)
+        margin = params.zone3_margin_by_backend.get(backend or "", params.zones.zone3_margin_m)
+        #: The zone thresholds this backend runs with (its own Zone III margin, if it has one).
+        self.zone_params = ZoneParams.model_validate(
+            {**params.zones.model_dump(), "zone3_margin_m": margin}
+        )
+        self.zones = ZoneClassifier(self.zone_params)
         self._last_s: float | None = None
         #: Where Zone III was entered: (insertion, distance), and whether on a confirmed fix.
         self._zone3_entry: tuple[float | None, float, bool] | None = None
+        #: The surest carina distance since the axis last moved: (insertion, distance,
+        #: confidence); see ``hold_fix_within_m``.
+        self._fix: tuple[float, float, float] | None = None
 
     def _anatomical_lower_bound(self, insertion_m: float | None) -> float | None:
         """The least tip-to-carina distance anatomy allows at this insertion, when that is
         beyond the placement window (with the hysteresis' margin), else None."""
         if insertion_m is None:
             return None
-        z = self.params.zones
+        z = self.zone_params
         least = self.params.carina.min_incisors_to_carina_m - insertion_m
         return least if least >= z.zone2_below_m + z.hysteresis_m else None
 
@@ -662,10 +753,31 @@ class PerceptionCore:
             return True
         if entry_s is None or insertion_m is None:
             return False
-        z = self.params.zones
+        z = self.zone_params
         return (
             entry_d + (entry_s - insertion_m) >= z.zone3_below_m + z.zone3_margin_m + z.hysteresis_m
         )
+
+    def _held(
+        self, insertion_m: float | None, distance: float | None, confidence: float, seen: bool
+    ) -> tuple[float | None, float, bool]:
+        """This frame's (distance, confidence, seen), or the surest confident fix taken
+        since the axis last moved (by more than ``hold_fix_within_m``), dead-reckoned."""
+        p = self.params
+        if insertion_m is None:
+            self._fix = None
+            return distance, confidence, seen
+        fix = self._fix
+        if fix is not None and abs(insertion_m - fix[0]) > p.hold_fix_within_m:
+            fix = self._fix = None  # the axis moved: frames speak for themselves again
+        sure = seen and distance is not None and confidence >= p.min_advance_confidence
+        if sure and distance is not None and (fix is None or confidence >= fix[2]):
+            self._fix = (insertion_m, distance, confidence)
+            return distance, confidence, seen
+        if fix is not None:
+            s0, d0, c0 = fix
+            return d0 - (insertion_m - s0), c0, True
+        return distance, confidence, seen
 
     def bad_frame(self, problem: str) -> Assessment:
         return Assessment(None, Zone.UNKNOWN, Cue.NONE, None, None, 0.0, False, problem)
@@ -690,6 +802,10 @@ class PerceptionCore:
             if not (math.isfinite(ring) and ring > 0.0):
                 return self.bad_frame("no wall ring in the depth map")
             u = carina.ridge_depth / ring
+        # the calibration is the carina ridge's; the far end keeps its own (far_end_ratio)
+        u_far = u
+        if carina.detected:
+            u = calibrate(u, self.calibration)
         if (
             insertion_m is not None
             and self._last_s is not None
@@ -732,7 +848,7 @@ class PerceptionCore:
             seen = True
         elif carina.detected:
             # near and unconfirmed: inside the window, Zone II (Maintain), no distance
-            z = p.zones
+            z = self.zone_params
             distance = max(frame_distance, z.zone3_below_m + z.zone3_margin_m + z.hysteresis_m)
             confidence = p.far_end_confidence
             seen = False
@@ -742,8 +858,8 @@ class PerceptionCore:
             # a saturated far field is not a measurement. Short of any adult carina by the
             # odometry (the pharynx, the upper trachea), anatomy says Zone I too.
             reach = self._anatomical_lower_bound(insertion_m)
-            far = frame_distance / self.far_end_ratio
-            z = p.zones
+            far = kappa * u_far / self.far_end_ratio
+            z = self.zone_params
             if far >= z.zone2_below_m:
                 distance, confidence = far, p.far_lumen_confidence
             elif reach is not None:
@@ -755,6 +871,7 @@ class PerceptionCore:
             else:
                 distance, confidence = None, 0.0
             seen = False
+        distance, confidence, seen = self._held(insertion_m, distance, confidence, seen)
         before = self.zones.zone
         zone = self.zones.update(
             distance, carina_seen=seen, release_iii=self._release_zone3(seen, insertion_m)

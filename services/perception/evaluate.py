@@ -15,12 +15,20 @@ exactly as the service would. Figures:
   frames that matter for placement, say how many do);
 - zone accuracy and the confusion matrix (truth rows, estimate columns, over every frame;
   unknown counts as wrong), and ``zone3_missed``: Zone III frames called I or II;
+  ``boundary_frames`` counts the frames whose true distance lies within
+  :data:`BOUNDARY_BAND_M` of a zone threshold - the stations fall every 2 mm from a whole
+  number of millimetres above the carina, so most insertions have a frame *at* 10.0 and
+  50.0 mm, whose truth label floating-point rounding decides - and
+  ``zone_accuracy_off_boundary`` is the accuracy over the others (``zone_accuracy`` stays
+  the figure over every frame);
 - lumen-centre error: px between the backend's lumen centre and the same estimator run on
   the simulator's depth (the definition: the robust maximum-depth point), at the frame's size;
 - frames/s of backend + core on this machine (rendering excluded).
 
 Seeds: training uses 1000-1999; development (looked at while tuning the method) 0-2 and
-2000-2999; the default, :data:`HELD_OUT_SEEDS`, is the held-out set. Each insertion starts with
+2000-2999; 100-102 and 300-302 were held out and have been looked at (once each after a
+method was fixed); the default, :data:`HELD_OUT_SEEDS`, is the fresh held-out set
+(docs/perception.md). Each insertion starts with
 a few frames above the glottis (the pharynx), scored as Zone I with no carina
 (``supraglottic_zone_i``, ``false_carina``).
 """
@@ -37,17 +45,28 @@ import numpy as np
 
 from bris.schemas.messages import Zone
 from bris.services.perception.backends import BackendUnavailableError, DepthBackend, make_backend
-from bris.services.perception.core import PerceptionCore, PerceptionParams, lumen_centre
+from bris.services.perception.core import (
+    PerceptionCore,
+    PerceptionParams,
+    ZoneParams,
+    lumen_centre,
+)
 from bris.services.perception.dataset import Sample, render_sequence
 from bris.services.sim.airway import AirwaySpecError
 
 ZONES = (Zone.I, Zone.II, Zone.III, Zone.UNKNOWN)
 #: Bumped when the evaluation's stations change (a cache of older renders is not reused).
 CACHE_VERSION = "v2"
-#: The evaluation's default seeds: the held-out set, never used in training (1000-1999) or in
-#: developing the method (0-2 and 2000-2999, looked at while tuning; docs/perception.md).
-HELD_OUT_SEEDS = (100, 101, 102)
+#: The evaluation's default seeds: the fresh held-out set, never used in training
+#: (1000-1999) or in developing the method (0-2 and 2000-2999, looked at while tuning);
+#: 100-102 and 300-302, earlier held-out sets, have been looked at (docs/perception.md).
+HELD_OUT_SEEDS = (400, 401, 402)
+#: Seeds of earlier held-out sets, looked at once each: not for tuning, not fresh either.
+LOOKED_AT_SEEDS = (100, 101, 102, 300, 301, 302)
 MAE_RANGE_M = (0.0, 0.10)
+#: A frame whose true distance is this near a zone threshold is a *boundary frame*: its truth
+#: label is decided by rounding (and by sub-millimetre pose jitter), not by anatomy.
+BOUNDARY_BAND_M = 0.0005
 
 
 @dataclass(frozen=True)
@@ -118,7 +137,9 @@ def run_sequence(
     return out
 
 
-def summarise(results: list[FrameResult]) -> dict[str, object]:
+def summarise(results: list[FrameResult], zones: ZoneParams | None = None) -> dict[str, object]:
+    zones = zones or ZoneParams()
+    thresholds = (zones.zone3_below_m, zones.zone2_below_m)
     in_range = [r for r in results if MAE_RANGE_M[0] < r.truth_m <= MAE_RANGE_M[1]]
     with_estimate = [r for r in in_range if r.estimate_m is not None]
 
@@ -138,6 +159,9 @@ def summarise(results: list[FrameResult]) -> dict[str, object]:
         for t in ZONES
     }
     correct = sum(1 for r in results if r.zone_truth is r.zone_estimate)
+    off_boundary = [
+        r for r in results if all(abs(r.truth_m - t) > BOUNDARY_BAND_M for t in thresholds)
+    ]
     seconds = sum(r.seconds for r in results)
     above = [r for r in results if r.supraglottic]
     return {
@@ -153,6 +177,12 @@ def summarise(results: list[FrameResult]) -> dict[str, object]:
             4,
         ),
         "zone_accuracy": round(correct / max(1, len(results)), 4),
+        "boundary_frames": len(results) - len(off_boundary),
+        "zone_accuracy_off_boundary": round(
+            sum(1 for r in off_boundary if r.zone_truth is r.zone_estimate)
+            / max(1, len(off_boundary)),
+            4,
+        ),
         "zone3_missed": sum(
             1 for r in results if r.zone_truth is Zone.III and r.zone_estimate in (Zone.I, Zone.II)
         ),
@@ -214,16 +244,24 @@ def evaluate(
                 file=sys.stderr,
             )
         results.extend(airway_results)
-        summary = summarise(airway_results)
+        summary = summarise(airway_results, params.zones)
         per_airway[airway] = {
             k: summary[k]
-            for k in ("mae_mm", "sd_mm", "zone_accuracy", "zone3_missed", "false_carina", "frames")
+            for k in (
+                "mae_mm",
+                "sd_mm",
+                "zone_accuracy",
+                "zone_accuracy_off_boundary",
+                "zone3_missed",
+                "false_carina",
+                "frames",
+            )
         }
     return {
         "backend": backend_name,
         "airways": airways,
         "seeds": seeds,
-        **summarise(results),
+        **summarise(results, params.zones),
         "per_airway": per_airway,
     }
 

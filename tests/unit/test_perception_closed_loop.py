@@ -155,3 +155,26 @@ def test_zone_iii_on_a_lone_detection_is_released_when_it_is_gone() -> None:
     far = DepthMap(airway_depth(0.5, 0.009), metric=False)
     after = core.assess(far, (SIZE, SIZE), None)
     assert after.zone is not Zone.III
+
+
+def test_a_still_axis_keeps_the_surest_fix_when_the_view_loses_the_carina() -> None:
+    """Railroading: the FOB held still while the ET tube turns its view away from the
+    carina. The last sure distance stands, dead-reckoned, until the axis moves."""
+    core = PerceptionCore(PerceptionParams(), metric=True)
+    s_held = CARINA_AT_M - 0.022
+    out = None
+    for s in np.arange(CARINA_AT_M - 0.028, s_held + 1e-9, 0.001):  # 6 mm: no lock yet
+        out = core.assess(
+            DepthMap(airway_depth(CARINA_AT_M - float(s)), True), (SIZE, SIZE), float(s)
+        )
+    assert out is not None and out.carina_distance_m is not None
+    assert out.confidence >= PerceptionParams().min_advance_confidence
+    sure = out.carina_distance_m
+    wall = np.full((SIZE, SIZE), 0.004, dtype=np.float32)  # no carina, no lumen: a wall
+    for _ in range(50):
+        held = core.assess(DepthMap(wall, True), (SIZE, SIZE), s_held + 0.0002)
+    assert held.zone is Zone.II and held.cue is not Cue.ADVANCE
+    assert held.carina_distance_m == pytest.approx(sure - 0.0002, abs=1e-9)
+    assert held.confidence >= PerceptionParams().min_advance_confidence
+    moved = core.assess(DepthMap(wall, True), (SIZE, SIZE), s_held + 0.003)
+    assert moved.carina_distance_m is None  # the axis moved: the frame speaks for itself

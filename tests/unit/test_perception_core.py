@@ -13,6 +13,7 @@ from bris.schemas.base import Header
 from bris.schemas.messages import CameraId, Cue, ImageEncoding, ImageFrame, Zone
 from bris.services.perception.backends import DepthMap
 from bris.services.perception.core import (
+    TINY_DISTANCE_CALIBRATION,
     CarinaParams,
     FrameCheck,
     PerceptionCore,
@@ -20,6 +21,7 @@ from bris.services.perception.core import (
     ScaleParams,
     ZoneClassifier,
     ZoneParams,
+    calibrate,
     check_frame,
     cue_for,
     find_carina,
@@ -444,3 +446,106 @@ def test_far_end_zone_ii_keeps_the_hysteresis_and_unnamed_backends_get_ratio_one
     seen = [core.assess(far_end_map(f), (SIZE, SIZE), 0.22).zone for f in (0.06, 0.054, 0.056)]
     # 54 mm / 1.1 < 5 cm: Zone II; 56 / 1.1 = 50.9 mm is within the 2 mm hysteresis: stays II
     assert seen == [Zone.I, Zone.II, Zone.II]
+
+
+# --- the per-backend calibration of the carina reading ---------------------------------------
+
+
+def test_calibration_interpolates_and_is_proportional_beyond_its_knots() -> None:
+    knots = ((1.0, 1.2), (2.0, 2.0), (4.0, 3.6))
+    assert calibrate(1.5, knots) == pytest.approx(1.6)
+    assert calibrate(0.5, knots) == pytest.approx(0.6)  # through 0 below the first knot
+    assert calibrate(8.0, knots) == pytest.approx(7.2)  # and above the last
+    assert calibrate(0.0, knots) == 0.0
+    grid = np.linspace(0.01, 10.0, 400)
+    assert np.all(np.diff([calibrate(float(u), knots) for u in grid]) > 0)  # order is kept
+    assert calibrate(2.7, ()) == 2.7  # no knots: the identity
+
+
+@pytest.mark.parametrize(
+    "knots",
+    [((1.0, 1.0), (1.0, 2.0)), ((1.0, 2.0), (2.0, 1.5)), ((0.0, 0.1), (1.0, 1.0)), ()],
+)
+def test_calibration_knots_must_increase_and_be_positive(
+    knots: tuple[tuple[float, float], ...],
+) -> None:
+    with pytest.raises(ValueError, match="distance_calibration"):
+        PerceptionParams(distance_calibration={"tiny": knots})
+
+
+def test_the_shipped_tiny_calibration_is_valid_and_only_for_tiny() -> None:
+    params = PerceptionParams()
+    assert params.distance_calibration["tiny"] == TINY_DISTANCE_CALIBRATION
+    assert PerceptionCore(params, backend="tiny").calibration == TINY_DISTANCE_CALIBRATION
+    assert PerceptionCore(params, backend="depth-anything-small").calibration == ()
+    assert PerceptionCore(params, metric=True, backend="tiny").calibration == ()  # never metric
+
+
+def test_calibration_scales_the_carina_reading_but_not_the_far_end() -> None:
+    """A calibration that doubles ``u`` doubles a seen carina's distance; a frame without a
+    carina (the far end stands in) is assessed exactly as without it."""
+    double = ((1.0, 2.0), (2.0, 4.0))
+    plain = PerceptionParams(distance_calibration={})
+    doubled = PerceptionParams(distance_calibration={"test": double})
+    carina = DepthMap(airway_depth(0.015, 0.009), metric=False)
+    one = PerceptionCore(plain, backend="test").assess(carina, (SIZE, SIZE), None)
+    two = PerceptionCore(doubled, backend="test").assess(carina, (SIZE, SIZE), None)
+    assert one.carina_detected and two.carina_detected
+    assert one.carina_distance_m is not None and two.carina_distance_m is not None
+    assert two.carina_distance_m == pytest.approx(2.0 * one.carina_distance_m, rel=1e-6)
+    tube = DepthMap(airway_depth(0.5, 0.009), metric=False)
+    for insertion in (None, 0.22):
+        a = PerceptionCore(plain, backend="test").assess(tube, (SIZE, SIZE), insertion)
+        b = PerceptionCore(doubled, backend="test").assess(tube, (SIZE, SIZE), insertion)
+        assert not a.carina_detected
+        assert (a.zone, a.cue, a.confidence, a.frame_distance_m) == (
+            b.zone,
+            b.cue,
+            b.confidence,
+            b.frame_distance_m,
+        )
+
+
+def test_a_backend_runs_with_its_own_zone_iii_margin() -> None:
+    params = PerceptionParams(zone3_margin_by_backend={"test": 0.001})
+    assert PerceptionParams().zone3_margin_by_backend == {"tiny": pytest.approx(0.0008)}
+    assert PerceptionCore(params, metric=True, backend="test").zone_params.zone3_margin_m == 0.001
+    other = PerceptionCore(params, metric=True, backend="other")
+    assert other.zone_params.zone3_margin_m == params.zones.zone3_margin_m == 0.0
+    near = DepthMap(airway_depth(0.0105, 0.009), metric=True)  # 10.5 mm: Zone II by the book
+    early = PerceptionCore(params, metric=True, backend="test").assess(near, (SIZE, SIZE), None)
+    book = PerceptionCore(params, metric=True, backend="other").assess(near, (SIZE, SIZE), None)
+    assert early.zone is Zone.III and early.cue is Cue.WITHDRAW
+    assert book.zone is Zone.II
+
+
+def test_a_zone_iii_margin_that_reaches_zone_ii_is_refused() -> None:
+    with pytest.raises(ValueError, match="zone3_margin_by_backend"):
+        PerceptionParams(
+            zones=ZoneParams(zone2_below_m=0.015), zone3_margin_by_backend={"tiny": 0.006}
+        )
+    with pytest.raises(ValueError, match="zone3_margin_by_backend"):
+        PerceptionParams(zone3_margin_by_backend={"tiny": -0.001})
+
+
+def test_frames_held_at_one_insertion_do_not_pile_up_in_the_fit() -> None:
+    """The FOB held 25 mm above the carina while the view changes (the ET tube railroaded
+    into it) and reads 19 mm in frame after frame: one sample per insertion bin, the newest,
+    keeps the approach's fix (the nearest sample weighs most on the extrapolation to the
+    carina, so it still moves some); without the bins 300 held frames outweigh the approach
+    and the dead reckoning runs past even the held reading."""
+    got = {}
+    for spacing_m in (0.0005, 0.0):
+        params = PerceptionParams(scale=ScaleParams(sample_spacing_m=spacing_m))
+        core = PerceptionCore(params)
+        distances = np.linspace(0.05, 0.025, 26)  # 1 mm steps
+        advance(core, distances, 0.009, carina_at_m=0.25, scales=np.ones(distances.size))
+        approach = len(core.tracker.samples)
+        held = DepthMap(airway_depth(0.019, 0.009), metric=False)
+        for _ in range(300):
+            got[spacing_m] = core.assess(held, (SIZE, SIZE), 0.225).carina_distance_m
+        assert len(core.tracker.samples) == (approach if spacing_m else approach + 300)
+    binned, piled = got[0.0005], got[0.0]
+    assert binned is not None and piled is not None
+    assert abs(binned - 0.025) < 0.005
+    assert abs(piled - 0.025) > 0.010

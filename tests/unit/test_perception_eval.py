@@ -56,6 +56,20 @@ def test_summary_figures() -> None:
         assert key in s
 
 
+def test_frames_at_a_zone_threshold_are_counted_apart() -> None:
+    results = [
+        result(10.0, 9.8, Zone.II, Zone.III),  # at the Zone III threshold: rounding decides
+        result(50.0, None, Zone.I, Zone.II),  # at the Zone II threshold
+        result(10.6, 10.9, Zone.II, Zone.II),  # 0.6 mm off it: an ordinary frame
+        result(9.0, 10.2, Zone.III, Zone.II),  # a real miss
+    ]
+    s = summarise(results)
+    assert s["boundary_frames"] == 2
+    assert s["zone_accuracy"] == pytest.approx(1 / 4)
+    assert s["zone_accuracy_off_boundary"] == pytest.approx(1 / 2)
+    assert s["zone3_missed"] == 1  # boundary or not, every frame counts here
+
+
 def test_spec_files_are_used_as_written(tmp_path: Path) -> None:
     path = tmp_path / "narrow.json"
     path.write_text(json.dumps({"name": "narrow", "trachea_diameter_m": 0.014}))
@@ -124,8 +138,30 @@ def test_insertions_start_in_the_pharynx() -> None:
 
 
 def test_eval_default_seeds_are_the_held_out_ones() -> None:
-    from bris.services.perception.evaluate import HELD_OUT_SEEDS
+    from bris.services.perception.evaluate import HELD_OUT_SEEDS, LOOKED_AT_SEEDS
     from bris.services.perception.train import TRAIN_SEED_BASE, TRAIN_SEED_MAX
 
     assert not set(HELD_OUT_SEEDS) & set(range(TRAIN_SEED_BASE, TRAIN_SEED_MAX + 1))
     assert not set(HELD_OUT_SEEDS) & {0, 1, 2}  # looked at in development
+    assert not set(HELD_OUT_SEEDS) & set(range(2000, 3000))
+    assert not set(HELD_OUT_SEEDS) & set(LOOKED_AT_SEEDS)  # earlier held-out sets
+
+
+def test_the_shipped_evaluation_airways_load() -> None:
+    """Every spec file kept for the evaluation (development and held out) is a valid airway,
+    named as its file; the held-out ones are not the development ones."""
+    from bris.services.sim.airway import load_spec
+
+    folder = Path(__file__).resolve().parents[2] / "services" / "perception" / "airways"
+    files = sorted(folder.glob("*.json"))
+    assert {f.stem for f in files} >= {"eval-narrow", "holdout3-mid-female"}
+    for path in files:
+        spec = load_spec(path)
+        assert spec.name == path.stem
+
+    def geometry(path: Path) -> str:
+        return load_spec(path).model_dump_json(exclude={"name"})
+
+    held_out = {geometry(f) for f in files if "holdout" in f.stem}
+    development = {geometry(f) for f in files if "eval" in f.stem}
+    assert not held_out & development
