@@ -61,6 +61,13 @@ class Zone(StrEnum):
 ZONE_III_BELOW_M = 0.01
 ZONE_II_BELOW_M = 0.05
 
+#: The rig's soft limits of its two lead-screw axes, m from home (board frame): the FOB
+#: insertion and the ET advance. The ET tube's tip rides 20 mm behind the FOB's with both
+#: carriages home, so the ET axis reaches past the FOB's deepest insertion by that much
+#: (it was 0.23 m: at a FOB held 240 mm in, the tube could never reach its tip).
+FOB_AXIS_MAX_M = 0.28
+ET_AXIS_MAX_M = 0.30
+
 
 class Cue(StrEnum):
     ADVANCE = "advance"

@@ -113,7 +113,7 @@ def build_parser() -> argparse.ArgumentParser:
         "with the simulator and a simulated operator, run one procedure from approach to arm "
         "retraction, record all traffic, stop cleanly, verify the MCAP and print a summary.",
     )
-    demo.add_argument("--duration", type=float, default=420.0, help="seconds at most (default 420)")
+    demo.add_argument("--duration", type=float, default=720.0, help="seconds at most (default 720)")
     demo.add_argument("--airway", default="standard", help="standard, constrained or a spec file")
     demo.add_argument("--out", type=Path, default=Path("recordings"), help="output directory")
     demo.add_argument("--json", action="store_true", help="print one JSON summary on stdout")

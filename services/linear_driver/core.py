@@ -54,6 +54,8 @@ from enum import StrEnum
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from bris.schemas.messages import (
+    ET_AXIS_MAX_M,
+    FOB_AXIS_MAX_M,
     AxisId,
     AxisMode,
     AxisState,
@@ -123,13 +125,13 @@ class AxisSettings(BaseModel):
 class FobInsertionSettings(AxisSettings):
     """Axis 0. The default soft limit lies inside the board's 300 mm travel."""
 
-    max_m: float = Field(default=0.28, gt=0.0, description="soft limit, board frame")
+    max_m: float = Field(default=FOB_AXIS_MAX_M, gt=0.0, description="soft limit, board frame")
 
 
 class EtAdvanceSettings(AxisSettings):
-    """Axis 1. The default soft limit lies inside the board's 250 mm travel."""
+    """Axis 1. The default soft limit lies inside the board's 320 mm travel."""
 
-    max_m: float = Field(default=0.23, gt=0.0, description="soft limit, board frame")
+    max_m: float = Field(default=ET_AXIS_MAX_M, gt=0.0, description="soft limit, board frame")
 
 
 #: The rig's defaults (every field has one, so a config may override any single field).

@@ -201,8 +201,8 @@ class AxisLimits(_Section):
         description="FOB advance on a fresh assessment that is unsure or not Advance (0: none)",
     )
     refuse_above_m_s: float = Field(default=0.1, gt=0.0, le=1.0)
-    fob_range_m: tuple[float, float] = (0.0, 0.28)
-    et_range_m: tuple[float, float] = (0.0, 0.23)
+    fob_range_m: tuple[float, float] = (0.0, m.FOB_AXIS_MAX_M)
+    et_range_m: tuple[float, float] = (0.0, m.ET_AXIS_MAX_M)
     held_speed_m_s: float = Field(
         default=1e-4, gt=0.0, le=0.01, description="FOB insertion slower than this: held"
     )

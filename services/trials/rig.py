@@ -46,8 +46,13 @@ class LockstepRigConfig(LoopConfig):
     tendon_deadline_s: float = Field(default=0.1, gt=0.0)
     max_torque_nm: float = Field(default=0.3, gt=0.0, le=3.0)
     axis_lease_s: float = Field(default=0.25, gt=0.0)
-    fob_travel_m: tuple[float, float] = Field(default=(0.0, 0.32), description="soft limits")
-    et_travel_m: tuple[float, float] = Field(default=(0.0, 0.32), description="soft limits")
+    #: the deployed rig's soft limits (the linear driver's and the supervisor's defaults)
+    fob_travel_m: tuple[float, float] = Field(
+        default=(0.0, m.FOB_AXIS_MAX_M), description="soft limits"
+    )
+    et_travel_m: tuple[float, float] = Field(
+        default=(0.0, m.ET_AXIS_MAX_M), description="soft limits"
+    )
 
 
 def encode_jpeg(rgb: np.ndarray, quality: int) -> bytes:

@@ -41,7 +41,7 @@ A = p.AxisFlag
 FOB, ET = m.AxisId.FOB_INSERTION, m.AxisId.ET_ADVANCE
 HOMED = A.HOMED
 MS = 1_000_000  # ns
-#: the default caps: 20 mm/s, homing 5 mm/s; soft limits [0, 0.28] and [0, 0.23] m.
+#: the default caps: 20 mm/s, homing 5 mm/s; soft limits [0, 0.28] and [0, 0.30] m.
 CAP_UM_S = 20_000
 HOMING_UM_S = 5_000
 NO_FLAGS = p.BoardFlag(0)
@@ -124,7 +124,7 @@ def test_axis_settings_are_checked(fields: dict[str, float], ok: bool) -> None:
 
 def test_every_axis_field_has_a_default_so_one_may_be_overridden() -> None:
     assert FobInsertionSettings(homing_speed_m_s=0.01).max_m == 0.28
-    assert EtAdvanceSettings().max_m == 0.23
+    assert EtAdvanceSettings().max_m == m.ET_AXIS_MAX_M == 0.30
     with pytest.raises(ValidationError):
         AxisSettings()  # type: ignore[call-arg]
 
@@ -226,13 +226,13 @@ COMMAND_CASES = [
     ),
     CommandCase(
         "position exactly on the max limit",
-        cmd(ET, P, position_m=0.23),
+        cmd(ET, P, position_m=0.30),
         APPROVED,
-        (p.MoveAbs(1, 230_000, CAP_UM_S),),
+        (p.MoveAbs(1, 300_000, CAP_UM_S),),
     ),
     CommandCase(
         "position beyond the max limit",
-        cmd(ET, P, position_m=0.2301),
+        cmd(ET, P, position_m=0.3001),
         REFUSED,
         reason="soft limits",
     ),
@@ -743,7 +743,7 @@ def test_a_session_halts_then_programs_the_board() -> None:
         p.SetMotion(0, 20_000, 100_000),
         p.SetMotion(1, 20_000, 100_000),
         p.SetLimits(0, 0, 280_000),
-        p.SetLimits(1, 0, 230_000),
+        p.SetLimits(1, 0, 300_000),
         p.SetStream(100),
     ]
     assert not core.connected

@@ -131,7 +131,7 @@ def test_hello_describes_the_board(host: Host) -> None:
     assert isinstance(info, p.HelloInfo)
     assert info.firmware_id == "BRIS-SIM"
     assert info.keepalive_ms == p.KEEPALIVE_DEFAULT_MS
-    assert [a.travel_um for a in info.axes] == [300_000, 250_000]
+    assert [a.travel_um for a in info.axes] == [300_000, 320_000]
     assert info.axes[0].um_per_microstep == 2.5
     host.ok(p.SetKeepalive(500))
     info = host.request(p.Hello())

@@ -103,7 +103,7 @@ class AxisConfig(BaseModel):
 #: The rig's axes: FOB insertion (axis 0) and ET-tube advancement (axis 1), NEMA 17 on a
 #: T8 screw with an 8 mm lead, 16 microsteps (2.5 µm a microstep).
 FOB_INSERTION = AxisConfig(name="fob_insertion", travel_um=300_000)
-ET_ADVANCE = AxisConfig(name="et_advance", travel_um=250_000)
+ET_ADVANCE = AxisConfig(name="et_advance", travel_um=320_000)
 
 
 _U8 = Annotated[int, Field(ge=0, le=0xFF)]
