@@ -115,9 +115,7 @@ def corrected(
     lin: Linearisation, c: np.ndarray, u_bar: np.ndarray, u_prev: np.ndarray
 ) -> Linearisation:
     """The linearisation of ``f(x[k], u[k]) + C (u[k] − u[k−1])`` from that of ``f``."""
-    du = u_bar.copy()
-    du[0] -= u_prev
-    du[1:] -= u_bar[:-1]
+    du = u_bar - previous_inputs(u_bar, u_prev)
     return Linearisation(f=lin.f + du @ c.T, a=lin.a, b=lin.b + c, b_prev=-c)
 
 
