@@ -19,8 +19,12 @@ waypoints. Human-like:
   FOB back until the cue clears; a lost view (no lumen to aim at, or no reliable guidance)
   backs it off slowly, steering the way the lumen last was, until it shows again; and when
   pushing on gains no insertion (the tip caught on the wall: the axis does not move) it
-  lets the tip straighten and backs off a centimetre before trying again — each start of
-  any of these counts as a corrective withdrawal;
+  lets the tip straighten and backs off a centimetre before trying again; and when the view
+  shows the oesophagus (its own reading: a collapsed muscular tube, no tracheal rings) it
+  pulls back out of it and a little further, then goes on carefully (slowly, steering by
+  the lumen) past where it had slipped in — each start of any of these counts as a
+  corrective withdrawal, unless it follows the last back-off within a few seconds (working
+  the scope back and forth is one correction);
 - it asks for the next phase only when the phase's goal is met and the supervisor lists it
   in ``allowed_next``.
 
@@ -66,6 +70,14 @@ class OperatorProfile(BaseModel):
     slow_down_m: float = Field(default=0.03, gt=0.0, description="beyond the target: slow down")
     withdraw_stick: float = Field(default=0.4, gt=0.0, le=1.0)
     lost_view_stick: float = Field(default=0.25, gt=0.0, le=1.0, description="backing off")
+    withdrawal_merge_s: float = Field(
+        default=3.0, ge=0.0, description="a back-off this soon after the last: the same one"
+    )
+    #: the lumen this far from the image centre (either axis) has gone off the view's edge
+    view_edge_px: float = Field(default=112.0, gt=0.0, description="lumen lost beyond")
+    off_centre_px: float = Field(
+        default=64.0, gt=0.0, description="the lumen this far off-centre: advance slowly"
+    )
     throttle: float = Field(default=0.8, ge=0.0, le=1.0)
     target_distance_m: float = Field(default=0.02, gt=0.0, description="FOB tip above carina")
     target_tolerance_m: float = Field(default=0.004, gt=0.0)
@@ -86,7 +98,17 @@ class OperatorProfile(BaseModel):
     unstick_timeout_s: float = Field(
         default=6.0, gt=0.0, description="backing off gains nothing this long: go on"
     )
+    oesophagus_back_m: float = Field(
+        default=0.02, gt=0.0, description="out of the oesophagus: backed off this much more"
+    )
+    retry_stick: float = Field(
+        default=0.3, gt=0.0, le=1.0, description="re-advancing where it slipped in"
+    )
     press_s: float = Field(default=0.2, gt=0.0, le=2.0, description="a button is held this long")
+    arm_start_s: float = Field(
+        default=1.5, gt=0.0, description="the arm not moving this long after a press: unseen"
+    )
+    press_attempts: int = Field(default=3, ge=1, le=10, description="waypoint presses at most")
     request_retry_s: float = Field(
         default=1.0, gt=0.0, description="a refused phase request is asked again this late"
     )
@@ -111,6 +133,8 @@ class Percept:
     arm_waypoint: str | None = None
     fob_insertion_m: float = 0.0
     et_tip_visible: bool = False
+    #: the operator's own reading of the view: the tip is in the oesophagus
+    in_oesophagus: bool = False
 
 
 @dataclass(frozen=True)
@@ -163,17 +187,27 @@ class SimulatedOperator:
     _withdrawing: bool = False
     _pressed: int | None = None
     _press_until_s: float = -1.0
+    _presses: int = 0
+    _arm_moved: bool = False
     _requested: Phase | None = None
     _requested_at_s: float = 0.0
     _hat: Hat = (0, 0)
     _last_steer: Hat = (0, 0)
     _lost: bool = False
+    _off_centre: bool = False
+    _backed_s: float = -math.inf  # the last step that backed off in navigation
     _delay_s: float = 0.0
     #: (since, insertion then) while pushing forward; None while not pushing.
     _push_from: tuple[float, float] | None = None
     #: Backing off after getting stuck, down to this insertion, until this time at most.
     _unstick_to_m: float | None = None
     _unstick_until_s: float = 0.0
+    #: Escaping the oesophagus: the insertion it was seen at; once out of it, the insertion
+    #: to back off to (until a time at most); then re-advancing carefully up to the first.
+    _oesophagus_at_m: float | None = None
+    _escape_to_m: float | None = None
+    _escape_until_s: float = 0.0
+    _careful_to_m: float | None = None
 
     def __post_init__(self) -> None:
         self._rng = np.random.default_rng(self.seed)
@@ -198,8 +232,10 @@ class SimulatedOperator:
         if seen.phase != self._phase:
             self._phase, self._phase_since_s = seen.phase, now_s
             self._on_target_since_s, self._pressed, self._requested = None, None, None
+            self._presses, self._arm_moved = 0, False
             self._withdrawing = False
             self._push_from, self._unstick_to_m = None, None
+            self._oesophagus_at_m = self._escape_to_m = self._careful_to_m = None
             self._delay_s = self._draw_delay()
         in_phase_s = now_s - (self._phase_since_s or now_s)
         phase = seen.phase
@@ -212,10 +248,19 @@ class SimulatedOperator:
             done = True
         elif phase in (Phase.APPROACH, Phase.ARM_RETRACTION):
             button = p.approach_button if phase is Phase.APPROACH else p.home_button
-            if self._pressed is None:
+            self._arm_moved = self._arm_moved or seen.arm_moving
+            # The arm not moving a while after the press: the press went unseen; press again.
+            unseen = not self._arm_moved and now_s - self._press_until_s >= p.arm_start_s
+            if self._pressed is None or (unseen and self._presses < p.press_attempts):
                 self._pressed, self._press_until_s = button, now_s + p.press_s
-            # arrived: the move it asked for has ended (give the arm a moment to start)
-            done = in_phase_s > 1.0 and not seen.arm_moving
+                self._presses += 1
+                unseen = False
+            # arrived: the move it asked for has ended — or it never started, after every try
+            # (the arm already there)
+            done = not seen.arm_moving and (
+                (self._arm_moved and in_phase_s > 1.0)
+                or (unseen and self._presses >= p.press_attempts)
+            )
         elif phase is Phase.FINE_ALIGNMENT:
             forward = p.fine_alignment_stick * math.sin(2 * math.pi * 0.5 * in_phase_s)
             done = in_phase_s >= p.fine_alignment_s
@@ -232,6 +277,9 @@ class SimulatedOperator:
             forward = 0.0 if done else -p.advance_stick
         request = None
         nxt = NEXT.get(phase)
+        if seen.in_oesophagus and phase in (Phase.TARGET_REACHED, Phase.FOB_HOLD):
+            # not where the tube must go: back to navigation (the FOB comes out first)
+            nxt, done = Phase.NAVIGATION, True
         # Asked once; asked again if the supervisor has not moved on a while later (refused).
         asked = self._requested == nxt and now_s - self._requested_at_s < p.request_retry_s
         if done and nxt is not None and nxt in seen.allowed_next and not asked:
@@ -242,9 +290,13 @@ class SimulatedOperator:
         action = self._act(
             now_s, (0.0, forward, 0.0), hat, self._held(now_s), request, hands_off=hands_off
         )
-        if started_withdrawal:
+        # One working of the scope back and forth is one correction: a back-off that starts
+        # within ``withdrawal_merge_s`` of the last one's end is not counted again.
+        if started_withdrawal and now_s - self._backed_s > p.withdrawal_merge_s:
             self.corrective_withdrawals += 1
             action = Action(**{**action.__dict__, "withdrawal_started": True})
+        if forward < 0 and phase in (Phase.NAVIGATION, Phase.TARGET_REACHED):
+            self._backed_s = now_s
         return action
 
     def _held(self, now_s: float) -> int | None:
@@ -252,11 +304,16 @@ class SimulatedOperator:
 
     def _navigate(self, now_s: float, seen: Percept) -> tuple[float, Hat, bool, bool]:
         p = self.profile
+        escaping = self._escape_oesophagus(now_s, seen)
+        if escaping is not None:
+            return escaping
         if self._unstick_to_m is not None:
             if seen.fob_insertion_m > self._unstick_to_m and now_s < self._unstick_until_s:
                 return -p.withdraw_stick, (0, 0), False, False  # tip relaxed, backing off
             self._unstick_to_m = None
         forward, hat, done, started = self._guide(now_s, seen)
+        if self._off_centre and forward > p.approach_stick:
+            forward = p.approach_stick  # steer first: slowly while the lumen is well off-centre
         if forward < p.approach_stick or started:
             self._push_from = None
         elif self._push_from is None:
@@ -269,7 +326,35 @@ class SimulatedOperator:
                 self._on_target_since_s = None
                 return -p.withdraw_stick, (0, 0), False, True
             self._push_from = (now_s, seen.fob_insertion_m)
+        if self._careful_to_m is not None:
+            if seen.fob_insertion_m >= self._careful_to_m:
+                self._careful_to_m = None
+            else:
+                forward = min(forward, p.retry_stick)
         return forward, hat, done, started
+
+    def _escape_oesophagus(
+        self, now_s: float, seen: Percept
+    ) -> tuple[float, Hat, bool, bool] | None:
+        """Out of the oesophagus with the tip relaxed, then ``oesophagus_back_m`` more: the
+        step's (forward, hat, goal met, a withdrawal starts), or None when not escaping."""
+        p = self.profile
+        if seen.in_oesophagus:
+            began = self._oesophagus_at_m is None
+            if began:
+                self._oesophagus_at_m = seen.fob_insertion_m
+            self._escape_to_m = None
+            self._push_from = self._unstick_to_m = self._on_target_since_s = None
+            return -p.withdraw_stick, (0, 0), False, began
+        if self._oesophagus_at_m is None:
+            return None
+        if self._escape_to_m is None:  # the view has just cleared
+            self._escape_to_m = seen.fob_insertion_m - p.oesophagus_back_m
+            self._escape_until_s = now_s + p.unstick_timeout_s
+        if seen.fob_insertion_m > self._escape_to_m and now_s < self._escape_until_s:
+            return -p.withdraw_stick, (0, 0), False, False
+        self._careful_to_m, self._oesophagus_at_m = self._oesophagus_at_m, None
+        return None
 
     def _guide(self, now_s: float, seen: Percept) -> tuple[float, Hat, bool, bool]:
         """Navigation by what the operator sees: (forward stick, hat, goal met, a corrective
@@ -293,6 +378,7 @@ class SimulatedOperator:
         arrow = seen.misalignment_px if seen.cue not in (None, Cue.NONE) else None
         aim = arrow if arrow is not None else seen.own_misalignment_px
         deadband = p.steer_deadband_px if arrow is not None else p.own_deadband_px
+        self._off_centre = aim is not None and max(abs(aim[0]), abs(aim[1])) > p.off_centre_px
         hat = (0, 0)
         if aim is not None:
             hat = hat_from_misalignment(aim, deadband)
@@ -303,12 +389,16 @@ class SimulatedOperator:
             self._on_target_since_s = None
             self._lost = False
             return -p.withdraw_stick, hat, False, started
-        if aim is None:
-            # The view is lost (nothing to aim at): back off slowly, still steering the way
-            # the lumen was, until it shows again. Each episode is a corrective withdrawal.
+        at_edge = aim is not None and max(abs(aim[0]), abs(aim[1])) >= p.view_edge_px
+        if aim is None or at_edge:
+            # The view is lost (nothing to aim at, or the lumen gone off its edge): back off
+            # slowly, steering the way the lumen is (or last was), until it shows again.
+            # Each episode is a corrective withdrawal.
             began = not self._lost
             self._lost = True
             self._on_target_since_s = None
+            if at_edge:
+                self._last_steer = hat
             return -p.lost_view_stick, self._last_steer, False, began
         self._lost = False
         if hat != (0, 0):

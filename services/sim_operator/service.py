@@ -12,9 +12,11 @@ lumen ahead). That reading is modelled from the simulator's truth (``sim/truth``
 only to model a person's eyes, never by the rig's services): the direction of the airway
 centreline 15 mm ahead of the tip, projected into the image (``image_size_px``,
 ``TIP_CAMERA_FOVY_DEG``), with a per-glance error (``own_noise_px``, redrawn every
-``glance_s``). ``guidance = false`` is the paper's ablation: no cue, no zone, no distance,
-no arrow; the operator steers by that reading alone and judges the distance to the carina
-by eye: the true distance plus a per-run bias and per-glance noise.
+``glance_s``), and whether the view shows the oesophagus (no rings, a collapsed tube:
+``in_oesophagus``). ``guidance = false`` is the paper's ablation: no cue, no zone, no
+distance, no arrow; the operator steers by that reading alone and judges the distance to
+the carina by eye: the true distance plus a per-run bias and per-glance noise (none in the
+oesophagus, where there is no carina to see).
 
 The ET tip "shows in the FOB view" when the ET axis has come ``et_visible_gap_m`` further
 than the FOB axis: with both carriages at zero the ET tip rides that far behind the FOB tip.
@@ -120,6 +122,8 @@ class SimOperatorNode:
                 x + float(self._own_noise_px[0]),
                 y + float(self._own_noise_px[1]),
             )
+        if truth is not None:
+            fields["in_oesophagus"] = truth.in_oesophagus
         if c.guidance:
             a = self._assessment.get()
             if a is not None and self._fresh(
@@ -131,7 +135,7 @@ class SimOperatorNode:
                     carina_distance_m=a.carina_distance_m,
                     misalignment_px=a.misalignment_px,
                 )
-        elif truth is not None:
+        elif truth is not None and not truth.in_oesophagus:  # no carina to judge by there
             by_eye = truth.tip_carina_distance_m + self._bias_m + self._distance_noise_m
             fields["carina_distance_m"] = max(0.0, by_eye)
         return Percept(**fields)  # type: ignore[arg-type]

@@ -68,3 +68,47 @@ def test_operator_confirms_phases_and_advances_on_the_cue(launcher: Launcher) ->
         return tip is not None and tip.velocity_m_s is not None and tip.velocity_m_s[2] < 0.002
 
     wait_until(stopped, "no advance once the assessment is stale", timeout_s=5.0)
+
+
+def test_without_guidance_it_goes_by_eye_and_pulls_out_of_the_oesophagus(
+    launcher: Launcher,
+) -> None:
+    bus = launcher.bus
+    phase = bus.publisher(Topics.PHASE)
+    truth = bus.publisher(Topics.SIM_TRUTH)
+    sticks = bus.latest(Topics.JOYSTICK)
+    launcher.start("sim-operator", ["operator.reaction_time_s=0.05", "seed=2", "guidance=false"])
+    launcher.wait_alive(["sim-operator"])
+
+    def seen(in_oesophagus: bool) -> float | None:
+        phase.send(
+            phase=m.Phase.NAVIGATION,
+            entered_ns=time.time_ns(),
+            allowed_next=[m.Phase.TARGET_REACHED],
+        )
+        truth.send(
+            tip_position_m=[0.0, 0.0, 0.1],
+            tip_carina_distance_m=0.08,
+            zone=m.Zone.I,
+            et_tip_position_m=[0.0, 0.0, 0.08],
+            et_tip_carina_distance_m=0.1,
+            contact_count=0,
+            contact_force_max_n=0.0,
+            contact_force_total_n=0.0,
+            in_oesophagus=in_oesophagus,
+            lumen_direction_cam=[0.0, 0.0, 1.0],
+        )
+        state = sticks.get()
+        return None if state is None else state.axes[1]
+
+    def pushing() -> bool:
+        y = seen(False)
+        return y is not None and y > 0.5
+
+    wait_until(pushing, "by eye, 8 cm from the carina and the lumen ahead: pushing on")
+
+    def pulling_back() -> bool:
+        y = seen(True)
+        return y is not None and y < -0.2
+
+    wait_until(pulling_back, "the view shows the oesophagus: pulling back out of it")

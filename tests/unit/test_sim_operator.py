@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import replace
 from typing import Any
@@ -99,6 +100,33 @@ def test_approach_presses_the_approach_button_and_waits_for_the_arm() -> None:
     assert requests(done) == [Phase.FINE_ALIGNMENT]
 
 
+def presses(actions: list[Action], button: int) -> list[int]:
+    """The steps at which ``button`` goes down."""
+    down = [False] + [a.buttons[button] for a in actions]
+    return [i for i, (was, now) in enumerate(itertools.pairwise(down)) if now and not was]
+
+
+def test_a_press_the_arm_did_not_answer_is_pressed_again() -> None:
+    run = Run(reaction_time_s=0.0, approach_button=2, press_s=0.2, arm_start_s=1.5)
+    still = allowing(Phase.APPROACH, arm_moving=False)
+    out = run.hold(still, 1.6)  # pressed 0.0-0.2 s; not yet given up on
+    assert presses(out, 2) == [0] and requests(out) == []
+    out = run.hold(still, 0.3)
+    assert len(presses(out, 2)) == 1 and requests(out) == []  # 1.5 s after the first ended
+    # the arm answers the second press: it waits for the move to end
+    moving = run.hold(replace(still, arm_moving=True, arm_waypoint="approach"), 2.0)
+    assert requests(moving) == [] and presses(moving, 2) == []
+    assert requests(run.hold(still, 0.3)) == [Phase.FINE_ALIGNMENT]
+
+
+def test_an_arm_that_never_moves_is_taken_as_there_after_the_last_press() -> None:
+    run = Run(reaction_time_s=0.0, press_s=0.2, arm_start_s=1.0, press_attempts=3)
+    out = run.hold(allowing(Phase.APPROACH, arm_moving=False), 5.0)
+    pressed = presses(out, 2)
+    asked = [i for i, a in enumerate(out) if a.phase_request is Phase.FINE_ALIGNMENT]
+    assert len(pressed) == 3 and asked and asked[0] > pressed[-1]
+
+
 def test_hands_off_the_stick_while_the_arm_moves_to_a_waypoint() -> None:
     run = Run(stick_noise=0.05, tremor_amplitude=0.02, reaction_time_s=0.0)
     moving = allowing(Phase.APPROACH, arm_moving=True, arm_waypoint="approach")
@@ -125,7 +153,7 @@ def test_navigation_advances_slows_and_reports_the_target() -> None:
 
 
 def test_a_withdraw_cue_is_one_corrective_withdrawal_until_cleared() -> None:
-    run = Run(reaction_time_s=0.0, target_distance_m=0.02)
+    run = Run(reaction_time_s=0.0, target_distance_m=0.02, withdrawal_merge_s=0.0)
     close = allowing(Phase.NAVIGATION, cue=Cue.WITHDRAW, carina_distance_m=0.008, zone=Zone.III)
     out = run.hold(close, 0.5)
     assert all(a.axes[1] < 0 for a in out)
@@ -234,3 +262,66 @@ def test_backing_off_that_gains_nothing_gives_up_after_a_while() -> None:
     out = run.hold(caught, 2.5)  # stuck after the window; then the axis will not move back
     assert sum(a.withdrawal_started for a in out) == 1 and out[-1].axes[1] < 0
     assert run.hold(caught, 1.0)[-1].axes[1] > 0  # 2 s of backing off gained nothing: go on
+
+
+def test_the_oesophagus_seen_is_left_and_re_entered_carefully() -> None:
+    run = Run(reaction_time_s=0.0, oesophagus_back_m=0.02, retry_stick=0.3)
+    steer = {"cue": Cue.ADVANCE, "misalignment_px": (0.0, -40.0)}
+    assert (
+        run.hold(allowing(Phase.NAVIGATION, fob_insertion_m=0.13, **steer), 0.1)[-1].axes[1] > 0.5
+    )
+    slipped = allowing(Phase.NAVIGATION, fob_insertion_m=0.14, in_oesophagus=True, **steer)
+    out = run.hold(slipped, 1.0)
+    assert all(a.axes[1] < 0 and a.hat == (0, 0) for a in out)  # out of it, tip relaxed
+    assert sum(a.withdrawal_started for a in out) == 1
+    # out of the oesophagus at 12 cm: still backing off, 2 cm more
+    cleared = allowing(Phase.NAVIGATION, fob_insertion_m=0.12, **steer)
+    assert run.hold(cleared, 0.1)[-1].axes[1] < 0
+    assert run.hold(replace(cleared, fob_insertion_m=0.105), 0.1)[-1].axes[1] < 0
+    # then on again, slowly and steering, until past where it slipped in
+    again = run.hold(replace(cleared, fob_insertion_m=0.099), 0.1)
+    assert again[-1].axes[1] == pytest.approx(0.3) and again[-1].hat == (0, 1)
+    assert run.hold(replace(cleared, fob_insertion_m=0.141), 0.1)[-1].axes[1] > 0.5
+    assert run.op.corrective_withdrawals == 1
+
+
+def test_a_target_reached_in_the_oesophagus_goes_back_to_navigation() -> None:
+    run = Run(reaction_time_s=0.0)
+    phase = Percept(
+        phase=Phase.TARGET_REACHED,
+        allowed_next=(Phase.FOB_HOLD, Phase.NAVIGATION),
+        cue=Cue.MAINTAIN,
+        carina_distance_m=0.02,
+        misalignment_px=(0.0, 0.0),
+        fob_insertion_m=0.2,
+        in_oesophagus=True,
+    )
+    out = run.hold(phase, 0.3)
+    assert requests(out) == [Phase.NAVIGATION] and out[-1].axes[1] < 0
+
+
+def test_a_lumen_off_the_views_edge_is_a_lost_view_and_off_centre_it_steers_first() -> None:
+    run = Run(reaction_time_s=0.0, view_edge_px=112.0, off_centre_px=64.0, approach_stick=0.3)
+    own = {"cue": Cue.NONE, "misalignment_px": None}
+    centred = run.hold(allowing(Phase.NAVIGATION, own_misalignment_px=(0.0, -20.0), **own), 0.1)
+    assert centred[-1].axes[1] == pytest.approx(0.8)  # by eye, the lumen ahead: on
+    off = run.hold(allowing(Phase.NAVIGATION, own_misalignment_px=(0.0, -90.0), **own), 0.1)
+    assert off[-1].axes[1] == pytest.approx(0.3) and off[-1].hat == (0, 1)
+    gone = run.hold(allowing(Phase.NAVIGATION, own_misalignment_px=(-30.0, -128.0), **own), 0.5)
+    assert all(a.axes[1] < 0 and a.hat == (0, 1) for a in gone)  # back off, steering to it
+    assert sum(a.withdrawal_started for a in gone) == 1
+    back = run.hold(allowing(Phase.NAVIGATION, own_misalignment_px=(0.0, -100.0), **own), 0.1)
+    assert back[-1].axes[1] == pytest.approx(0.3) and run.op.corrective_withdrawals == 1
+
+
+def test_backing_off_again_within_a_few_seconds_is_the_same_correction() -> None:
+    run = Run(reaction_time_s=0.0, withdrawal_merge_s=3.0)
+    ahead = allowing(Phase.NAVIGATION, cue=Cue.NONE, misalignment_px=None)
+    seen, gone = (0.0, -20.0), (0.0, -128.0)
+    for pause_s in (1.0, 2.0, 4.0):  # the lumen off the edge for 0.5 s, then back in view
+        run.hold(replace(ahead, own_misalignment_px=gone), 0.5)
+        run.hold(replace(ahead, own_misalignment_px=seen), pause_s)
+    # three back-offs: the second 1 s after the first, the third 2 s after it: one
+    # correction; the fourth, 4 s after the third: another
+    run.hold(replace(ahead, own_misalignment_px=gone), 0.5)
+    assert run.op.corrective_withdrawals == 2
