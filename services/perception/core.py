@@ -128,6 +128,12 @@ class CarinaParams(_Params):
     #: axis' zero), so a fork seen much nearer is the laryngopharynx — the larynx and the
     #: oesophagus entrance side by side look like two openings with a ridge — not the carina.
     min_incisors_to_carina_m: float = Field(default=0.18, ge=0.0, le=0.4)
+    #: The same prior's reach for a frame that shows no lumen at all (its far end nearer than
+    #: ``PerceptionParams.far_end_min_m``: a wall, the inlet's folds): unknown there (cue none)
+    #: becomes Zone I at the anatomy's confidence, cue none too - the operator and the
+    #: supervisor see the same. A frame whose far end says Zone II keeps the 18 cm bound: the
+    #: loop's path through the laryngeal inlet turns on that cue (docs/perception.md).
+    no_lumen_incisors_to_carina_m: float = Field(default=0.20, ge=0.0, le=0.4)
 
 
 class ScaleParams(_Params):
@@ -733,13 +739,18 @@ class PerceptionCore:
         #: confidence); see ``hold_fix_within_m``.
         self._fix: tuple[float, float, float] | None = None
 
-    def _anatomical_lower_bound(self, insertion_m: float | None) -> float | None:
-        """The least tip-to-carina distance anatomy allows at this insertion, when that is
-        beyond the placement window (with the hysteresis' margin), else None."""
+    def _anatomical_lower_bound(
+        self, insertion_m: float | None, bound_m: float | None = None
+    ) -> float | None:
+        """The least tip-to-carina distance anatomy allows at this insertion (the carina at
+        least ``bound_m`` past the axis' zero; default ``min_incisors_to_carina_m``), when that
+        is beyond the placement window (with the hysteresis' margin), else None."""
         if insertion_m is None:
             return None
         z = self.zone_params
-        least = self.params.carina.min_incisors_to_carina_m - insertion_m
+        if bound_m is None:
+            bound_m = self.params.carina.min_incisors_to_carina_m
+        least = bound_m - insertion_m
         return least if least >= z.zone2_below_m + z.hysteresis_m else None
 
     def _release_zone3(self, seen: bool, insertion_m: float | None) -> bool:
@@ -860,6 +871,9 @@ class PerceptionCore:
             reach = self._anatomical_lower_bound(insertion_m)
             far = kappa * u_far / self.far_end_ratio
             z = self.zone_params
+            no_lumen = self._anatomical_lower_bound(
+                insertion_m, p.carina.no_lumen_incisors_to_carina_m
+            )
             if far >= z.zone2_below_m:
                 distance, confidence = far, p.far_lumen_confidence
             elif reach is not None:
@@ -868,6 +882,8 @@ class PerceptionCore:
                 # inside the window by the far end: Zone II (never III without the carina)
                 distance = max(far, z.zone3_below_m + z.zone3_margin_m + z.hysteresis_m)
                 confidence = p.far_end_confidence
+            elif no_lumen is not None:
+                distance, confidence = no_lumen, p.anatomy_confidence
             else:
                 distance, confidence = None, 0.0
             seen = False

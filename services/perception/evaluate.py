@@ -26,8 +26,8 @@ exactly as the service would. Figures:
 - frames/s of backend + core on this machine (rendering excluded).
 
 Seeds: training uses 1000-1999; development (looked at while tuning the method) 0-2 and
-2000-2999; 100-102 and 300-302 were held out and have been looked at (once each after a
-method was fixed); the default, :data:`HELD_OUT_SEEDS`, is the fresh held-out set
+2000-2999; 100-102, 300-302 and 400-402 were held out and have been looked at (once each
+after a method was fixed); the default, :data:`HELD_OUT_SEEDS`, is the fresh held-out set
 (docs/perception.md). Each insertion starts with
 a few frames above the glottis (the pharynx), scored as Zone I with no carina
 (``supraglottic_zone_i``, ``false_carina``).
@@ -59,10 +59,11 @@ ZONES = (Zone.I, Zone.II, Zone.III, Zone.UNKNOWN)
 CACHE_VERSION = "v2"
 #: The evaluation's default seeds: the fresh held-out set, never used in training
 #: (1000-1999) or in developing the method (0-2 and 2000-2999, looked at while tuning);
-#: 100-102 and 300-302, earlier held-out sets, have been looked at (docs/perception.md).
-HELD_OUT_SEEDS = (400, 401, 402)
+#: 100-102, 300-302 and 400-402, earlier held-out sets, have been looked at
+#: (docs/perception.md).
+HELD_OUT_SEEDS = (500, 501, 502)
 #: Seeds of earlier held-out sets, looked at once each: not for tuning, not fresh either.
-LOOKED_AT_SEEDS = (100, 101, 102, 300, 301, 302)
+LOOKED_AT_SEEDS = (100, 101, 102, 300, 301, 302, 400, 401, 402)
 MAE_RANGE_M = (0.0, 0.10)
 #: A frame whose true distance is this near a zone threshold is a *boundary frame*: its truth
 #: label is decided by rounding (and by sub-millimetre pose jitter), not by anatomy.

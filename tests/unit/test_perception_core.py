@@ -396,9 +396,33 @@ def test_short_of_any_carina_by_the_odometry_is_zone_i_without_advance() -> None
     assert high.cue is Cue.NONE
     low = PerceptionCore(params).assess(flat, (SIZE, SIZE), 0.20)
     assert low.zone is Zone.UNKNOWN and low.cue is Cue.NONE
-    # the bound keeps the hysteresis' margin: just short of it is not enough
-    edge = params.carina.min_incisors_to_carina_m - params.zones.zone2_below_m - 0.001
+    # the bound keeps the hysteresis' margin: just short of it is not enough (a view with no
+    # lumen has its own, farther bound: below)
+    edge = params.carina.no_lumen_incisors_to_carina_m - params.zones.zone2_below_m - 0.001
     assert PerceptionCore(params).assess(flat, (SIZE, SIZE), edge).zone is Zone.UNKNOWN
+
+
+def test_no_lumen_short_of_the_farther_bound_is_zone_i_with_the_cue_unknown_gets() -> None:
+    """No lumen in view (the inlet's folds, a wall) at 14 cm of insertion: the 18 cm bound
+    does not reach (4 cm is inside the window), the no-lumen bound (20 cm: 6 cm) does - Zone
+    I at the anatomy's confidence, cue none: what unknown shows, so the operator and the
+    supervisor (both below ``min_advance_confidence``) see the same. A far end inside the
+    window at the same insertion keeps Zone II (Maintain): the loop's path through the inlet
+    turns on that cue (docs/perception.md)."""
+    params = PerceptionParams()
+    flat = DepthMap(np.full((SIZE, SIZE), 0.004, np.float32) + bump(64, 64) * 0.01, metric=False)
+    result = PerceptionCore(params).assess(flat, (SIZE, SIZE), 0.14)
+    assert result.zone is Zone.I and result.cue is Cue.NONE
+    assert result.confidence == pytest.approx(params.anatomy_confidence)
+    assert result.confidence < params.min_advance_confidence
+    assert result.carina_distance_m is None
+    unbounded = PerceptionParams(
+        carina=CarinaParams(no_lumen_incisors_to_carina_m=params.carina.min_incisors_to_carina_m)
+    )
+    before = PerceptionCore(unbounded).assess(flat, (SIZE, SIZE), 0.14)
+    assert before.zone is Zone.UNKNOWN and before.cue is result.cue
+    window = PerceptionCore(params, metric=True).assess(far_end_map(0.04), (SIZE, SIZE), 0.14)
+    assert window.zone is Zone.II and window.cue is Cue.MAINTAIN
 
 
 def test_a_laryngopharyngeal_fork_is_zone_i_not_a_carina() -> None:
