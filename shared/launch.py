@@ -67,7 +67,17 @@ class Launcher:
         self._alive_changed = threading.Condition()
         settings = ZenohSettings(listen=(self.endpoint,))
         self.bus = Bus(ZenohTransport(settings), rig=rig, source=source)
+        self._role_buses: list[Bus] = []
         self.bus.watch_liveliness(liveliness_pattern(rig), self._on_liveliness)
+
+    def role_bus(self, source: str) -> Bus:
+        """Another session on this launcher's Zenoh, publishing as ``source`` (a test playing
+        the console, say); closed with the launcher."""
+        bus = Bus(
+            ZenohTransport(ZenohSettings(connect=(self.endpoint,))), rig=self.rig, source=source
+        )
+        self._role_buses.append(bus)
+        return bus
 
     @property
     def child_zenoh(self) -> list[str]:
@@ -217,6 +227,8 @@ class Launcher:
 
     def close(self) -> None:
         self.stop_all()
+        for bus in self._role_buses:
+            bus.close()
         self.bus.close()
 
     def __enter__(self) -> Launcher:

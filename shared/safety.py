@@ -14,15 +14,25 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+#: Who may reset a latched e-stop (``header.source`` of the EStop message); anyone engages
+#: one. The supervisor and every actuator driver hold to it (their configs default to it).
+ESTOP_RESET_SOURCES: tuple[str, ...] = ("console", "estop", "operator")
+
+
+def reset_refused(engaged: bool, source: str, reset_sources: Sequence[str]) -> bool:
+    """True for a reset (``engaged`` False) from a source that may not reset."""
+    return not engaged and source not in reset_sources
+
 
 @dataclass
 class EStopLatch:
     """Engaged by any ``engage``; released only by an explicit ``reset`` (never by time).
 
-    Who may reset is the caller's policy (the supervisor checks ``header.source``); the
-    latch itself only holds the state. ``restate_reason``: a repeated engage replaces the
-    reason and operator (the linear and arm drivers report the latest e-stop's reason in
-    their fault); by default a repeat keeps the first (the supervisor).
+    Who may reset is the caller's policy (:func:`reset_refused` on ``header.source``, in the
+    supervisor and every driver); the latch itself only holds the state. ``restate_reason``:
+    a repeated engage replaces the reason and operator (the linear and arm drivers report
+    the latest e-stop's reason in their fault); by default a repeat keeps the first (the
+    supervisor).
     """
 
     latched: bool = False

@@ -22,11 +22,13 @@ from typing import Generic, Protocol, TypeVar
 
 from pydantic import Field
 
+from bris.schemas.messages import EStop
 from bris.schemas.topics import Topics
 from bris.shared.bus import Bus, ZenohTransport
 from bris.shared.clock import Clock, WallClock
 from bris.shared.config import ConfigError, ServiceConfig, load_config
 from bris.shared.health import HealthTracker
+from bris.shared.safety import ESTOP_RESET_SOURCES, reset_refused
 
 C = TypeVar("C", bound="LoopConfig")
 
@@ -35,6 +37,26 @@ log = logging.getLogger("bris.service")
 
 class LoopConfig(ServiceConfig):
     loop_hz: float = Field(default=50.0, gt=0.0, le=10_000.0, description="step() rate")
+
+
+class ActuatorConfig(LoopConfig):
+    """An actuator driver's: it hears the e-stop itself and honours a reset only from these."""
+
+    estop_reset_sources: tuple[str, ...] = Field(
+        default=ESTOP_RESET_SOURCES, min_length=1, description="header.source that may reset"
+    )
+
+
+def estop_admitted(message: EStop, reset_sources: Sequence[str]) -> bool:
+    """False (and logged) for a reset from a source that may not reset; the latch holds."""
+    if reset_refused(message.engaged, message.header.source, reset_sources):
+        log.warning(
+            "e-stop reset from %r (operator %r) ignored: not an e-stop reset source",
+            message.header.source,
+            message.operator,
+        )
+        return False
+    return True
 
 
 class Node(Protocol):

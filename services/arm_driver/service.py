@@ -49,7 +49,7 @@ from bris.services.arm_driver.core import (
 from bris.services.arm_driver.sim_backend import KinematicArm, KinematicLimits, SimArmBackend
 from bris.services.arm_driver.xarm_backend import XArmBackend
 from bris.shared.clock import Clock
-from bris.shared.service import LoopConfig, Runtime, ServiceDefinition
+from bris.shared.service import ActuatorConfig, Runtime, ServiceDefinition, estop_admitted
 
 log = logging.getLogger("bris.arm_driver")
 
@@ -68,7 +68,7 @@ class SimSettings(BaseModel):
     max_angular_speed_rad_s: float = Field(default=0.5, gt=0.0, le=10.0)
 
 
-class ArmDriverConfig(LoopConfig):
+class ArmDriverConfig(ActuatorConfig):
     loop_hz: float = Field(default=50.0, gt=0.0, le=500.0, description="ArmState rate")
     backend: Literal["sim", "xarm"] = "sim"
     xarm_host: str = Field(default="192.168.1.200", min_length=1)
@@ -177,6 +177,8 @@ class ArmDriverNode:
 
     def _on_estop(self, message: EStop) -> None:
         """The bus's thread: hand over and wake the loop."""
+        if not estop_admitted(message, self._config.estop_reset_sources):
+            return
         self._estops.append(message)
         self._estop_arrived.set()
 

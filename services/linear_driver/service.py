@@ -58,7 +58,7 @@ from bris.services.linear_driver.serial_io import (
     ProtocolMismatchError,
     StepperLink,
 )
-from bris.shared.service import LoopConfig, Runtime, ServiceDefinition
+from bris.shared.service import ActuatorConfig, Runtime, ServiceDefinition, estop_admitted
 from bris.shared.wire import stepper as p
 
 log = logging.getLogger("bris.linear_driver")
@@ -69,7 +69,7 @@ COMMAND_QUEUE = 64
 ESTOP_QUEUE = 256
 
 
-class LinearDriverConfig(LoopConfig):
+class LinearDriverConfig(ActuatorConfig):
     loop_hz: float = Field(default=100.0, gt=0.0, le=1000.0)
     port: str = Field(default="/dev/ttyACM0", min_length=1, description="serial device")
     baudrate: int = Field(default=921_600, gt=0, description="ignored by USB CDC")
@@ -172,6 +172,8 @@ class LinearDriverNode:
 
     def _on_estop(self, message: EStop) -> None:
         """Zenoh's thread: hand over, and flag an engage for the link's waits."""
+        if not estop_admitted(message, self._config.estop_reset_sources):
+            return
         self._estops.append(message)
         if message.engaged:
             self._estop_now.set()

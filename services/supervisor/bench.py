@@ -65,7 +65,7 @@ from bris.services.sim.wire.dynamixel_bus import xm430_bus
 from bris.services.sim.wire.pty_device import PtyDevice
 from bris.services.sim.wire.stepper_board import StepperBoard
 from bris.shared.bench.drivers import RegisterEvent, RegisterWatch
-from bris.shared.bus import Bus, ZenohSettings, ZenohTransport
+from bris.shared.bus import Bus
 from bris.shared.launch import Launcher
 
 DEFAULT_SECONDS = 10.0
@@ -254,11 +254,6 @@ def _log_file(launcher: Launcher, name: str) -> Path:
     return launcher.log_dir / f"{name}.log"
 
 
-def _bus(launcher: Launcher, source: str) -> Bus:
-    settings = ZenohSettings(connect=(launcher.endpoint,))
-    return Bus(ZenohTransport(settings), rig=launcher.rig, source=source)
-
-
 def run(seconds: float, chain_choice: str = "auto", log_dir: Path | None = None) -> dict[str, Any]:
     """The bench; ``log_dir``: keep the services' logs there (else a temporary folder)."""
     from bris.services.registry import SERVICES
@@ -275,7 +270,9 @@ def run(seconds: float, chain_choice: str = "auto", log_dir: Path | None = None)
         Devices(tmp, stderr=_log_file(launcher, "devices")) as devices,
     ):
         logs = str(launcher.log_dir)
-        shape, teleop, console = (_bus(launcher, s) for s in ("shape-sensing", "teleop", "console"))
+        shape, teleop, console = (
+            launcher.role_bus(s) for s in ("shape-sensing", "teleop", "console")
+        )
         try:
             teleop.declare_alive("teleop")
             approved: list[tuple[int, m.TendonCommand]] = []
@@ -436,9 +433,6 @@ def run(seconds: float, chain_choice: str = "auto", log_dir: Path | None = None)
             if exited:
                 _say(f"processes that exited during the bench: {exited}")
             raise
-        finally:
-            for bus in (shape, teleop, console):
-                bus.close()
     return {
         "loop_p50_ms": _pct(loop_ns, 50),
         "loop_p99_ms": _pct(loop_ns, 99),

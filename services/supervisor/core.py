@@ -55,7 +55,15 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from bris.schemas import messages as m
 from bris.schemas.base import Header, Message
 from bris.schemas.topics import Topics
-from bris.shared.safety import Arrival, EStopLatch, InsertionJam, Presence, StreamTracker
+from bris.shared.safety import (
+    ESTOP_RESET_SOURCES,
+    Arrival,
+    EStopLatch,
+    InsertionJam,
+    Presence,
+    StreamTracker,
+    reset_refused,
+)
 
 P = m.Phase
 NS = 1_000_000_000
@@ -265,7 +273,7 @@ class SupervisorSettings(_Section):
         default_factory=_default_sources, description="request topic path → header.source"
     )
     estop_reset_sources: tuple[str, ...] = Field(
-        default=("console", "estop", "operator"), description="anyone engages; these reset"
+        default=ESTOP_RESET_SOURCES, description="anyone engages; these reset"
     )
     tendon: TendonLimits = TendonLimits()
     arm: ArmLimits = ArmLimits()
@@ -564,7 +572,7 @@ class SupervisorCore:
     def on_estop(self, msg: m.EStop, now: Now) -> bool:
         """Latch or reset; True when the latch changed. A reset from a source not allowed
         to reset is ignored (and reported)."""
-        if not msg.engaged and msg.header.source not in self.settings.estop_reset_sources:
+        if reset_refused(msg.engaged, msg.header.source, self.settings.estop_reset_sources):
             self._faults.pulse(
                 "estop_reset_refused",
                 COMPONENT,

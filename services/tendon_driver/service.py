@@ -71,7 +71,7 @@ from bris.services.tendon_driver.dynamixel_io import (
     StartupError,
 )
 from bris.shared.clock import Clock
-from bris.shared.service import LoopConfig, Runtime, ServiceDefinition
+from bris.shared.service import ActuatorConfig, Runtime, ServiceDefinition, estop_admitted
 
 log = logging.getLogger(__name__)
 
@@ -89,7 +89,7 @@ XM430_BAUDRATES = (9_600, 57_600, 115_200, 1_000_000, 2_000_000, 3_000_000, 4_00
 Tendon4Float = tuple[float, float, float, float]
 
 
-class TendonDriverConfig(LoopConfig):
+class TendonDriverConfig(ActuatorConfig):
     loop_hz: float = Field(default=100.0, ge=100.0, le=1000.0, description="bus cycles per second")
     port: str = Field(default="/dev/ttyUSB0", min_length=1, description="serial device")
     baudrate: int = Field(default=1_000_000, description="bus baud rate (the servos' setting)")
@@ -317,6 +317,8 @@ class TendonDriverNode:
 
     def _on_estop(self, message: m.EStop) -> None:
         """Zenoh's thread: hand over; an engage also interrupts the bus I/O."""
+        if not estop_admitted(message, self.config.estop_reset_sources):
+            return
         self._estops.put(message)
         if message.engaged:
             self._urgent.set()

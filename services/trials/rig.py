@@ -26,6 +26,7 @@ from bris.schemas.topics import Topics
 from bris.services.sim.airway import load_spec
 from bris.services.sim.sensors import ShapeSensor, ShapeSensorParams, endoscope_image
 from bris.services.sim.world import SimWorld
+from bris.shared.safety import ESTOP_RESET_SOURCES, reset_refused
 from bris.shared.service import LoopConfig, Runtime, ServiceDefinition
 
 log = logging.getLogger(__name__)
@@ -141,7 +142,8 @@ class LockstepRig:
     def step(self, now_mono_ns: int) -> None:
         c = self.config
         for stop in self._estops.drain():
-            self.estop_latched = stop.engaged
+            if not reset_refused(stop.engaged, stop.header.source, ESTOP_RESET_SOURCES):
+                self.estop_latched = stop.engaged
         lease_ns = round(c.axis_lease_s * 1e9)
         for cmd in self._axis_cmds.drain():
             axis = self.fob if cmd.axis is m.AxisId.FOB_INSERTION else self.et

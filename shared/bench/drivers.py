@@ -119,7 +119,12 @@ def _all_torque(watch: RegisterWatch, since_ns: int, value: int) -> int | None:
 def _estop_latencies(launcher: Launcher, watch: RegisterWatch) -> list[int]:
     """E-stop published → Torque Enable 0 in all four servos, ``ESTOP_TRIALS`` times (each
     followed by a reset and the torque back on)."""
-    estop = launcher.bus.publisher(Topics.ESTOP)
+    estop = launcher.role_bus("console").publisher(Topics.ESTOP)  # a source that may reset
+    deadline = time.monotonic() + 10.0
+    while not estop.has_subscribers():  # a new session: wait until the driver is matched
+        if time.monotonic() > deadline:
+            raise RuntimeError("the tendon driver never subscribed to the console's e-stop")
+        time.sleep(0.01)
     out: list[int] = []
     rng = np.random.default_rng(1)
     for _ in range(ESTOP_TRIALS):

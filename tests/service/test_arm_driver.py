@@ -93,7 +93,7 @@ def test_velocity_deadline_waypoint_and_estop(launcher: Launcher) -> None:
     arm = Arm(
         velocity=bus.publisher(Topics.ARM_VELOCITY_APPROVED),
         waypoint=bus.publisher(Topics.ARM_WAYPOINT_APPROVED),
-        estop=bus.publisher(Topics.ESTOP),
+        estop=launcher.role_bus("console").publisher(Topics.ESTOP),
         state_queue=bus.queue(Topics.ARM_STATE, maxlen=10_000),
         fault_queue=bus.queue(Topics.FAULT, maxlen=10_000),
     )

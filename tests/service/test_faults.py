@@ -40,7 +40,7 @@ from bris.services.supervisor import standin
 from bris.services.tendon_driver.core import CURRENT_UNIT_A, DATASHEET_TORQUE_CONSTANT_NM_PER_A
 from bris.shared import codec
 from bris.shared.bench.drivers import RegisterWatch
-from bris.shared.bus import Bus, Publisher, ZenohSettings, ZenohTransport
+from bris.shared.bus import Bus, Publisher
 from bris.shared.launch import Launcher
 from tests.bus_wait import wait_until
 
@@ -253,10 +253,6 @@ class Stack:
         wait_until(lambda: any(match(x) for x in self.recorded(topic)), f"{what} in the MCAP", 10.0)
 
 
-def role_bus(launcher: Launcher, source: str) -> Bus:
-    return Bus(ZenohTransport(ZenohSettings(connect=(launcher.endpoint,))), rig=RIG, source=source)
-
-
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
     tmp = tmp_path_factory.mktemp("faults")
@@ -278,7 +274,7 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
             Topics.TENDON_APPROVED,
         ):
             seen.on(launcher.bus, topic)
-        buses = {r: role_bus(launcher, r) for r in ("shape-sensing", "teleop", "console")}
+        buses = {r: launcher.role_bus(r) for r in ("shape-sensing", "teleop", "console")}
         buses["teleop"].declare_alive("teleop")
         launcher.start("recorder", [f"output_dir={json.dumps(str(out_dir))}"])
         launcher.start(
@@ -324,8 +320,6 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
             for p in [backbone, *s.pumps]:
                 p.close()
             launcher.stop_all()
-            for bus in buses.values():
-                bus.close()
             if LATENCIES:
                 print(
                     "\nfault latencies (ms):", {k: round(v * 1e3, 1) for k, v in LATENCIES.items()}
@@ -353,18 +347,15 @@ def test_out_of_range_value_and_forged_source_are_refused(stack: Stack) -> None:
     assert d.verdict is V.REFUSED and "out of range" in d.reason
     record_latency("out_of_range_refused", t - t0)
 
-    mallory = role_bus(stack.launcher, "mallory")
-    try:
-        forger = mallory.publisher(Topics.TENDON_REQUEST)
-        wait_until(forger.has_subscribers, "the supervisor to hear mallory", 20.0)
-        t0 = time.monotonic()
-        forger.send(torque_nm=np.full(4, 0.1))
-        t, d = stack.decision("mallory", Topics.TENDON_REQUEST, lambda d: True, "forged decision")
-        assert d.verdict is V.REFUSED and "not allowed" in d.reason
-        record_latency("forged_source_refused", t - t0)
-        stack.fault("forged_source", True, t0)
-    finally:
-        mallory.close()
+    mallory = stack.launcher.role_bus("mallory")
+    forger = mallory.publisher(Topics.TENDON_REQUEST)
+    wait_until(forger.has_subscribers, "the supervisor to hear mallory", 20.0)
+    t0 = time.monotonic()
+    forger.send(torque_nm=np.full(4, 0.1))
+    t, d = stack.decision("mallory", Topics.TENDON_REQUEST, lambda d: True, "forged decision")
+    assert d.verdict is V.REFUSED and "not allowed" in d.reason
+    record_latency("forged_source_refused", t - t0)
+    stack.fault("forged_source", True, t0)
     # Nothing of theirs got through: every approval came from the MPC's 0.05 N·m.
     for _, approved in stack.seen.items[Topics.TENDON_APPROVED.path]:
         assert approved.header.source == "supervisor"

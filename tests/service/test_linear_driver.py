@@ -218,7 +218,7 @@ def rig(launcher: Launcher, tmp_path: Path) -> Iterator[Rig]:
             launcher=launcher,
             pty=pty,
             commands=bus.publisher(Topics.LINEAR_APPROVED),
-            estops=bus.publisher(Topics.ESTOP),
+            estops=launcher.role_bus("console").publisher(Topics.ESTOP),
             state_queue=bus.queue(Topics.LINEAR_STATE, maxlen=100_000),
             fault_queue=bus.queue(Topics.FAULT, maxlen=10_000),
         )

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 import threading
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -19,7 +19,7 @@ import pytest
 from bris.schemas import messages as m
 from bris.schemas.base import Message
 from bris.schemas.topics import Topic, Topics
-from bris.shared.bus import Bus, ZenohSettings, ZenohTransport
+from bris.shared.bus import Bus
 from bris.shared.launch import Launcher
 from tests.bus_wait import wait_until
 
@@ -59,19 +59,9 @@ class Listen:
         return self.find(topic, match, after)
 
 
-def role_bus(launcher: Launcher, source: str) -> Bus:
-    transport = ZenohTransport(ZenohSettings(connect=(launcher.endpoint,)))
-    return Bus(transport, rig=launcher.rig, source=source)
-
-
 @pytest.fixture
-def roles(launcher: Launcher) -> Iterator[dict[str, Bus]]:
-    buses = {name: role_bus(launcher, name) for name in ("teleop", "console", "mallory")}
-    try:
-        yield buses
-    finally:
-        for bus in buses.values():
-            bus.close()
+def roles(launcher: Launcher) -> dict[str, Bus]:
+    return {name: launcher.role_bus(name) for name in ("teleop", "console", "mallory")}
 
 
 def test_arms_on_liveliness_gates_requests_and_latches_the_estop(

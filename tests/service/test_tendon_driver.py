@@ -301,7 +301,8 @@ def test_command_deadline_leaves_the_tendons_slack_with_torque_on(rig: Rig) -> N
 def test_estop_latches_goal_zero_and_torque_off_until_reset(rig: Rig) -> None:
     rig.commands.play(PULL)
     rig.connected_following()
-    estop = rig.launcher.bus.publisher(Topics.ESTOP)
+    estop = rig.launcher.role_bus("console").publisher(Topics.ESTOP)
+    wait_until(estop.has_subscribers, "the driver subscribed to the console's e-stop")
     estop.send(engaged=True, reason="test", operator="operator-b")
     rig.wait_registers("torque_enable", (0,) * 4, timeout_s=2.0)
     assert rig.registers("goal_current") == (0,) * 4
@@ -310,6 +311,11 @@ def test_estop_latches_goal_zero_and_torque_off_until_reset(rig: Rig) -> None:
     for _ in range(3):
         rig.wait_states(10)
         assert rig.registers("goal_current") == (0,) * 4
+        assert rig.registers("torque_enable") == (0,) * 4
+    # A reset from a source that may not reset (here the launcher's) leaves the latch.
+    rig.launcher.bus.publisher(Topics.ESTOP).send(engaged=False, reason="forged", operator="x")
+    for _ in range(3):
+        rig.wait_states(10)
         assert rig.registers("torque_enable") == (0,) * 4
     estop.send(engaged=False, reason="reset", operator="operator-b")
     rig.wait_registers("torque_enable", (1,) * 4)

@@ -67,7 +67,12 @@ def test_estop_latches_torque_off_until_reset() -> None:
     pull_for(0.2)
     state = tendon_state.get()
     assert rig.torque_nm[0] == 0.0 and state is not None and not state.torque_enabled
-    estop.send(engaged=False, reason="reset", operator="b")
+    estop.send(engaged=False, reason="forged", operator="b")  # "trial" may not reset
+    pull_for(0.1)
+    assert rig.torque_nm[0] == 0.0 and rig.estop_latched
+    stack.new_bus("console").publisher(Topics.ESTOP).send(
+        engaged=False, reason="reset", operator="b"
+    )
     pull_for(0.1)
     assert rig.torque_nm[0] == 0.1
     stack.run(lambda: False, max_s=0.3)  # no fresh command: the deadline's slack

@@ -6,15 +6,31 @@ from __future__ import annotations
 import pytest
 
 from bris.shared.safety import (
+    ESTOP_RESET_SOURCES,
     Arrival,
     CommandDeadline,
     EStopLatch,
     InsertionJam,
     Presence,
     StreamTracker,
+    reset_refused,
 )
 
 MS = 1_000_000
+
+
+@pytest.mark.parametrize(
+    ("engaged", "source", "refused"),
+    [
+        (True, "mallory", False),  # anyone engages
+        (False, "mallory", True),  # not anyone resets
+        (False, "launcher", True),
+        (False, "console", False),
+        (False, "estop", False),
+    ],
+)
+def test_only_the_reset_sources_may_reset(engaged: bool, source: str, refused: bool) -> None:
+    assert reset_refused(engaged, source, ESTOP_RESET_SOURCES) is refused
 
 
 def test_estop_latches_until_an_explicit_reset() -> None:
