@@ -350,9 +350,25 @@ def test_out_of_range_value_and_forged_source_are_refused(stack: Stack) -> None:
     mallory = stack.launcher.role_bus("mallory")
     forger = mallory.publisher(Topics.TENDON_REQUEST)
     wait_until(forger.has_subscribers, "the supervisor to hear mallory", 20.0)
-    t0 = time.monotonic()
-    forger.send(torque_nm=np.full(4, 0.1))
-    t, d = stack.decision("mallory", Topics.TENDON_REQUEST, lambda d: True, "forged decision")
+    # A new session's first sample can be lost while its route is still being set up
+    # (seen once in CI): the forger tries again every 0.5 s; the first decision counts.
+    key = Topics.TENDON_REQUEST.key(RIG)
+    found = None
+    for _ in range(40):
+        t0 = time.monotonic()
+        forger.send(torque_nm=np.full(4, 0.1))
+        deadline = t0 + 0.5
+        while found is None and time.monotonic() < deadline:
+            found = stack.seen.first(
+                Topics.DECISION,
+                lambda d: d.request_key == key and d.request_source == "mallory",
+                t0,
+            )
+            time.sleep(0.002)
+        if found is not None:
+            break
+    assert found is not None, "no decision on mallory's forged request in 20 s"
+    t, d = found
     assert d.verdict is V.REFUSED and "not allowed" in d.reason
     record_latency("forged_source_refused", t - t0)
     stack.fault("forged_source", True, t0)
