@@ -119,9 +119,10 @@ def _all_torque(watch: RegisterWatch, since_ns: int, value: int) -> int | None:
 def _estop_latencies(launcher: Launcher, watch: RegisterWatch) -> list[int]:
     """E-stop published → Torque Enable 0 in all four servos, ``ESTOP_TRIALS`` times (each
     followed by a reset and the torque back on)."""
-    estop = launcher.role_bus("console").publisher(Topics.ESTOP)  # a source that may reset
+    estop = launcher.bus.publisher(Topics.ESTOP)  # anyone may engage
+    reset_by = launcher.role_bus("console").publisher(Topics.ESTOP)  # a source that may reset
     deadline = time.monotonic() + 10.0
-    while not estop.has_subscribers():  # a new session: wait until the driver is matched
+    while not reset_by.has_subscribers():  # a new session: wait until the driver is matched
         if time.monotonic() > deadline:
             raise RuntimeError("the tendon driver never subscribed to the console's e-stop")
         time.sleep(0.01)
@@ -137,12 +138,17 @@ def _estop_latencies(launcher: Launcher, watch: RegisterWatch) -> list[int]:
                 raise RuntimeError("the e-stop did not turn the torque off within 2 s")
             time.sleep(0.01)  # the landing time is the emulator's stamp, not this poll's
         out.append(landed - sent.header.mono_ns)
-        reset = estop.send(engaged=False, reason="bench", operator="bench")
-        assert reset.header.mono_ns is not None
-        deadline = time.monotonic() + 3.0
-        while _all_torque(watch, reset.header.mono_ns, 1) is None:
+        # The reset is asked again every 0.5 s until the torque is back (a reset is
+        # idempotent; a new session's first sample can be lost while its route is set up).
+        first = reset_by.send(engaged=False, reason="bench", operator="bench")
+        assert first.header.mono_ns is not None
+        deadline, again = time.monotonic() + 3.0, time.monotonic() + 0.5
+        while _all_torque(watch, first.header.mono_ns, 1) is None:
             if time.monotonic() > deadline:
                 raise RuntimeError("the torque did not come back within 3 s of the reset")
+            if time.monotonic() > again:
+                reset_by.send(engaged=False, reason="bench", operator="bench")
+                again = time.monotonic() + 0.5
             time.sleep(0.005)
     return out
 
