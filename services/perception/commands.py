@@ -91,6 +91,12 @@ def add_commands(
     train.add_argument(
         "--first-seed", type=int, default=1000, help="first training seed (1000-1999)"
     )
+    train.add_argument(
+        "--oesophagus",
+        type=float,
+        default=None,
+        help="fraction of the rendered poses in the oesophagus (default: none)",
+    )
     train.add_argument("--json", action="store_true", help="one JSON object on stdout")
     train.set_defaults(
         handler=lambda a: _call(
@@ -103,6 +109,7 @@ def add_commands(
             as_json=a.json,
             first_seed=a.first_seed,
             init=a.init,
+            **({} if a.oesophagus is None else {"oesophagus_fraction": a.oesophagus}),
         )
     )
     bench = bench_sub.add_parser(

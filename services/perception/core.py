@@ -14,7 +14,8 @@ No bus, no clock, no threads. The steps, each a function or a small class tested
    lumen is 20 px right of centre, steer right; (0, -20) means steer up.
 4. :func:`find_carina` - the carina: two deep openings (the main bronchi) with a nearer ridge
    between them; the ridge depth, and a confidence from the openings' depth contrast over
-   the ridge and their size.
+   the ridge and their size; openings that reach barely beyond a near ridge are a capped
+   tube's end read as a ring, not the bronchi (:func:`shallow_openings`).
 5. scale: the carina's depth is divided by the depth of a ring of tracheal wall at a fixed
    field angle in the same frame (:func:`ring_depth`), which cancels any per-frame scale of
    a relative backend; ``u = carina depth / ring depth`` is dimensionless. In a tube of
@@ -134,6 +135,14 @@ class CarinaParams(_Params):
     #: supervisor see the same. A frame whose far end says Zone II keeps the 18 cm bound: the
     #: loop's path through the laryngeal inlet turns on that cue (docs/perception.md).
     no_lumen_incisors_to_carina_m: float = Field(default=0.20, ge=0.0, le=0.4)
+    #: The openings of a carina are the main bronchi, centimetres long: seen from a ridge
+    #: nearer than ``opening_check_below_m``, both read at least ``min_opening_depth_m`` deeper
+    #: than it (at the scale prior; the development airways: 14 mm and more with ``tiny``). A
+    #: tube's capped end does not: in the oesophagus ``tiny`` read the near-lit cap as near and
+    #: the rim around it as deep, a ring the detector split into two "openings" 1.5-4.9 mm
+    #: deeper than a "ridge" 5-16 mm away (docs/perception.md, "The oesophagus"): no carina.
+    min_opening_depth_m: float = Field(default=0.008, ge=0.0, le=0.1)
+    opening_check_below_m: float = Field(default=0.020, ge=0.0, le=0.2)
 
 
 class ScaleParams(_Params):
@@ -417,6 +426,7 @@ class CarinaFinding:
     ridge_px: tuple[float, float] | None  # in WORK_PX coordinates
     openings_px: tuple[tuple[float, float], ...]  # the bronchial openings' centroids
     contrast: float
+    opening_depth: float = 0.0  # depth units of the map: the shallower opening's deepest
 
 
 def find_carina(depth: np.ndarray, params: CarinaParams, field_stop: float = 0.80) -> CarinaFinding:
@@ -482,8 +492,20 @@ def _openings(
     if confidence <= 0.0:
         return None
     return CarinaFinding(
-        True, confidence, ridge, (float(xs[k]), float(ys[k])), (pa, pb), float(contrast)
+        True,
+        confidence,
+        ridge,
+        (float(xs[k]), float(ys[k])),
+        (pa, pb),
+        float(contrast),
+        min(peak_a, peak_b),
     )
+
+
+def shallow_openings(ridge_m: float, opening_beyond_m: float, params: CarinaParams) -> bool:
+    """A ridge ``ridge_m`` away whose openings reach only ``opening_beyond_m`` beyond it is no
+    carina (:attr:`CarinaParams.min_opening_depth_m`): a capped tube's end, read as a ring."""
+    return ridge_m < params.opening_check_below_m and opening_beyond_m < params.min_opening_depth_m
 
 
 def ring_depth(depth: np.ndarray, params: ScaleParams) -> float:
@@ -807,12 +829,12 @@ class PerceptionCore:
         )
         carina = find_carina(depth.depth, p.carina, p.field_stop)
         if self.metric:
-            u = carina.ridge_depth
+            u, u_open = carina.ridge_depth, carina.opening_depth
         else:
             ring = ring_depth(depth.depth, p.scale)
             if not (math.isfinite(ring) and ring > 0.0):
                 return self.bad_frame("no wall ring in the depth map")
-            u = carina.ridge_depth / ring
+            u, u_open = carina.ridge_depth / ring, carina.opening_depth / ring
         # the calibration is the carina ridge's; the far end keeps its own (far_end_ratio)
         u_far = u
         if carina.detected:
@@ -834,6 +856,8 @@ class PerceptionCore:
             and insertion_m + frame_distance < p.carina.min_incisors_to_carina_m
         ):
             carina = replace(carina, detected=False, confidence=0.0)  # not the carina: too near
+        if carina.detected and shallow_openings(frame_distance, kappa * (u_open - u_far), p.carina):
+            carina = replace(carina, detected=False, confidence=0.0)  # a tube's end, not a fork
         if (
             carina.detected
             and insertion_m is not None

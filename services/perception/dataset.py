@@ -25,7 +25,7 @@ from bris.services.sim.airway import BUILTIN_NAMES, AirwaySpec, load_spec, varie
 from bris.services.sim.sensors import EndoscopeOptics, endoscope_image
 from bris.services.sim.world import SimWorld
 
-Path = Literal["main", "right_bronchus", "left_bronchus"]
+Path = Literal["main", "right_bronchus", "left_bronchus", "oesophagus"]
 
 #: JPEG quality of the simulated FOB camera stream (the sim service's default).
 JPEG_QUALITY = 85
@@ -36,7 +36,7 @@ DEPTH_CLIP_M = 0.15
 @dataclass(frozen=True)
 class Station:
     path: Path
-    s_m: float  # main: tip arc length from the incisors; a bronchus: past its start
+    s_m: float  # main: tip arc length from the incisors; a bronchus, the oesophagus: past its start
 
 
 @dataclass(frozen=True)
@@ -55,6 +55,7 @@ class Sample:
     insertion_m: float  # FOB axis position (the LINEAR_STATE odometry)
     trachea_start_carina_m: float
     supraglottic: bool = False  # the tip above the glottis (pharynx): no carina in reach
+    in_oesophagus: bool = False  # the tip in the oesophagus: no carina there at all
 
 
 def airway_for_seed(name: str, seed: int, variation: float) -> AirwaySpec:
@@ -99,6 +100,23 @@ def insertion_stations(
     )
 
 
+#: Oesophagus stations stop this short of its capped far end (the tip cannot be in the cap).
+OESOPHAGUS_CAP_CLEARANCE_M = 0.002
+
+
+def oesophagus_stations(world: SimWorld, step_m: float, pharynx: bool = True) -> list[Station]:
+    """Stations of a misplaced insertion: (with ``pharynx``) the supraglottic stations of
+    :func:`insertion_stations`, then down the oesophagus from its start to just short of its
+    cap, every ``step_m`` - the tip's whole oesophageal run (the simulator models a tube
+    behind the larynx, capped at its far end)."""
+    g = world.geometry
+    stations = insertion_stations(world, step_m, 0.0, pharynx)
+    above = [st for st in stations if st.path == "main" and st.s_m < g.glottis_s_m]
+    length = g.branch("oesophagus").length_m
+    run = np.arange(0.0, length - OESOPHAGUS_CAP_CLEARANCE_M + 1e-9, step_m)
+    return above + [Station("oesophagus", float(t)) for t in run]
+
+
 def perturb_tip(world: SimWorld, rng: np.random.Generator, sigma_rad: float, joints: int) -> None:
     """Bend the distal ``joints`` hinges by N(0, sigma) each: an off-axis view."""
     model, data = world.model, world.data
@@ -134,14 +152,20 @@ def render_sequence(
     sigma_rad: float = 0.02,
     gain_range: tuple[float, float] = (0.8, 1.25),
     stations: list[Station] | None = None,
+    oesophagus: bool = False,
 ) -> Iterator[Sample]:
     """Frames along insertion through ``airway`` (seeded: anatomy, pose jitter, exposure,
-    sensor noise), in insertion order."""
+    sensor noise), in insertion order; with ``oesophagus`` (and no ``stations``), down the
+    oesophagus instead (:func:`oesophagus_stations`)."""
     spec = airway_for_seed(airway, seed, variation)
     rng = np.random.default_rng(10_000 + seed)
     with SimWorld(spec, seed=seed) as world:
         g = world.geometry
-        chosen = stations or insertion_stations(world, step_m, start_above_carina_m)
+        chosen = stations or (
+            oesophagus_stations(world, step_m)
+            if oesophagus
+            else insertion_stations(world, step_m, start_above_carina_m)
+        )
         gain = float(rng.uniform(*gain_range))
         for index, station in enumerate(chosen):
             world.place_along_airway(station.s_m, station.path)
@@ -166,4 +190,5 @@ def render_sequence(
                 insertion_m=world.insertion_m,
                 trachea_start_carina_m=float(g.carina_s_m - g.trachea_start_s_m),
                 supraglottic=station.path == "main" and station.s_m < g.glottis_s_m,
+                in_oesophagus=station.path == "oesophagus",
             )

@@ -23,7 +23,13 @@ exactly as the service would. Figures:
   the figure over every frame);
 - lumen-centre error: px between the backend's lumen centre and the same estimator run on
   the simulator's depth (the definition: the robust maximum-depth point), at the frame's size;
-- frames/s of backend + core on this machine (rendering excluded).
+- frames/s of backend + core on this machine (rendering excluded);
+- the oesophagus: for each airway and seed a second, misplaced insertion - the pharynx, then
+  down the oesophagus from its start to its capped end, every 2 mm, through a fresh core with
+  the odometry advancing - where no carina exists: ``oesophagus_frames`` and
+  ``oesophagus_false_carina``, the fraction of them with a carina reported (seen, or a
+  distance) or Zone II or III; ``oesophagus_confident`` counts those at a confidence the
+  supervisor acts on (``min_advance_confidence``). These frames are in no other figure.
 
 Seeds: training uses 1000-1999; development (looked at while tuning the method) 0-2 and
 2000-2999; 100-102, 300-302 and 400-402 were held out and have been looked at (once each
@@ -81,6 +87,8 @@ class FrameResult:
     seconds: float
     supraglottic: bool = False  # the tip above the glottis
     carina_detected: bool = False  # the core saw a carina in this frame
+    in_oesophagus: bool = False  # the tip in the oesophagus (a misplaced insertion)
+    confidence: float = 0.0  # the assessment's
 
 
 def run_sequence(
@@ -133,13 +141,45 @@ def run_sequence(
                 seconds,
                 supraglottic=getattr(sample, "supraglottic", False),
                 carina_detected=result.carina_detected,
+                in_oesophagus=getattr(sample, "in_oesophagus", False),
+                confidence=result.confidence,
             )
         )
     return out
 
 
-def summarise(results: list[FrameResult], zones: ZoneParams | None = None) -> dict[str, object]:
+def false_carina(r: FrameResult) -> bool:
+    """A frame that vouches for a carina: one seen, a distance, or Zone II or III."""
+    return r.carina_detected or r.estimate_m is not None or r.zone_estimate in (Zone.II, Zone.III)
+
+
+def oesophagus_figures(
+    results: list[FrameResult], confident_at: float | None = None
+) -> dict[str, object]:
+    """The oesophagus figures over ``results``' oesophagus frames (module docstring)."""
+    if confident_at is None:
+        confident_at = PerceptionParams().min_advance_confidence
+    oes = [r for r in results if r.in_oesophagus]
+    false = [r for r in oes if false_carina(r)]
+    return {
+        "oesophagus_frames": len(oes),
+        "oesophagus_false_carina": round(len(false) / len(oes), 4) if oes else None,
+        "oesophagus_carina": sum(1 for r in oes if r.carina_detected or r.estimate_m is not None),
+        "oesophagus_zone_ii": sum(1 for r in oes if r.zone_estimate is Zone.II),
+        "oesophagus_zone_iii": sum(1 for r in oes if r.zone_estimate is Zone.III),
+        "oesophagus_confident": sum(1 for r in false if r.confidence >= confident_at),
+    }
+
+
+def summarise(
+    results: list[FrameResult],
+    zones: ZoneParams | None = None,
+    confident_at: float | None = None,
+) -> dict[str, object]:
+    """The figures (module docstring); oesophagus frames count only in ``oesophagus_*``."""
     zones = zones or ZoneParams()
+    oesophagus = oesophagus_figures(results, confident_at)
+    results = [r for r in results if not r.in_oesophagus]
     thresholds = (zones.zone3_below_m, zones.zone2_below_m)
     in_range = [r for r in results if MAE_RANGE_M[0] < r.truth_m <= MAE_RANGE_M[1]]
     with_estimate = [r for r in in_range if r.estimate_m is not None]
@@ -199,22 +239,25 @@ def summarise(results: list[FrameResult], zones: ZoneParams | None = None) -> di
         "lumen_error_px": round(float(np.mean([r.lumen_error_px for r in results])), 2),
         "fps": round(len(results) / seconds, 1) if seconds > 0 else None,
         "frames": len(results),
+        **oesophagus,
     }
 
 
-def _sequence(airway: str, seed: int, cache: Path | None) -> list[Sample]:
-    """Rendered frames of one insertion (from ``cache`` when given and present)."""
+def _sequence(airway: str, seed: int, cache: Path | None, oesophagus: bool = False) -> list[Sample]:
+    """Rendered frames of one insertion (from ``cache`` when given and present); down the
+    oesophagus with ``oesophagus``."""
     import pickle
 
     if cache is not None:
         cache.mkdir(parents=True, exist_ok=True)
         name = "".join(c if c.isalnum() else "_" for c in airway)
-        path = cache / f"{name}_{seed}_{CACHE_VERSION}.pkl"
+        route = "_oesophagus" if oesophagus else ""
+        path = cache / f"{name}_{seed}{route}_{CACHE_VERSION}.pkl"
         if path.is_file():
             with path.open("rb") as f:
                 loaded: list[Sample] = pickle.load(f)
                 return loaded
-    samples = list(render_sequence(airway, seed))
+    samples = list(render_sequence(airway, seed, oesophagus=oesophagus))
     if cache is not None:
         with path.open("wb") as f:
             pickle.dump(samples, f)
@@ -236,16 +279,20 @@ def evaluate(
         airway_results: list[FrameResult] = []
         for seed in seeds:
             started = time.monotonic()
-            samples = _sequence(airway, seed, cache)
-            got = run_sequence(samples, backend, params)
-            airway_results.extend(got)
+            got = run_sequence(_sequence(airway, seed, cache), backend, params)
+            # the misplaced insertion, through a fresh core of its own; its pharynx frames
+            # (the same stations as the insertion's) are scored once, there
+            down = run_sequence(_sequence(airway, seed, cache, oesophagus=True), backend, params)
+            oes = [r for r in down if r.in_oesophagus]
+            airway_results.extend(got + oes)
             print(
-                f"eval {backend_name}: {airway} seed {seed}: {len(got)} frames "
+                f"eval {backend_name}: {airway} seed {seed}: {len(got)} frames, "
+                f"{len(oes)} in the oesophagus "
                 f"({time.monotonic() - started:.0f} s)",
                 file=sys.stderr,
             )
         results.extend(airway_results)
-        summary = summarise(airway_results, params.zones)
+        summary = summarise(airway_results, params.zones, params.min_advance_confidence)
         per_airway[airway] = {
             k: summary[k]
             for k in (
@@ -256,13 +303,15 @@ def evaluate(
                 "zone3_missed",
                 "false_carina",
                 "frames",
+                "oesophagus_frames",
+                "oesophagus_false_carina",
             )
         }
     return {
         "backend": backend_name,
         "airways": airways,
         "seeds": seeds,
-        **summarise(results, params.zones),
+        **summarise(results, params.zones, params.min_advance_confidence),
         "per_airway": per_airway,
     }
 

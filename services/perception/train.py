@@ -19,7 +19,11 @@ from pathlib import Path
 
 import numpy as np
 
-from bris.services.perception.dataset import Station, render_sequence
+from bris.services.perception.dataset import (
+    OESOPHAGUS_CAP_CLEARANCE_M,
+    Station,
+    render_sequence,
+)
 
 TRAIN_SEED_BASE = 1000
 TRAIN_SEED_MAX = 1999
@@ -42,13 +46,34 @@ MIX_FAR_BAND = 0.25
 MIX_PHARYNX = 0.15
 FAR_BAND_M = (0.025, 0.075)
 PHARYNX_ABOVE_GLOTTIS_M = 0.04
+#: Before any of those: this fraction of the poses in the oesophagus, anywhere from its start
+#: to just short of its capped end (``--oesophagus``; the rest of the mix above is then drawn
+#: in its proportions). The shipped weights never saw an oesophagus - they read its near-lit
+#: cap as near and the rim around it as deep, a ring the carina detector split into two
+#: "openings" (the core's ``CarinaParams.min_opening_depth_m`` rejects it). 0 by default, so
+#: the documented commands still make the shipped weights: a fine-tune with oesophagus frames
+#: was measured and not shipped (docs/perception.md, "The oesophagus"); a retrain with them
+#: must re-fit the calibrations (``TINY_DISTANCE_CALIBRATION``, ``far_end_ratio``).
+MIX_OESOPHAGUS = 0.0
 
 
-def _stations(rng: np.random.Generator, count: int, glottis_to_carina_m: float) -> list[Station]:
+def _stations(
+    rng: np.random.Generator,
+    count: int,
+    glottis_to_carina_m: float,
+    oesophagus_length_m: float = 0.08,
+    oesophagus_fraction: float = MIX_OESOPHAGUS,
+) -> list[Station]:
     """``count`` random poses; "main" stations carry *minus* their height above the carina
     (resolved against the airway by the caller)."""
+    if not 0.0 <= oesophagus_fraction <= 1.0:
+        raise ValueError(f"oesophagus fraction {oesophagus_fraction} is not in 0..1")
     out: list[Station] = []
     for _ in range(count):
+        if rng.uniform() < oesophagus_fraction:
+            reach = max(0.0, oesophagus_length_m - OESOPHAGUS_CAP_CLEARANCE_M)
+            out.append(Station("oesophagus", float(rng.uniform(0.0, reach))))
+            continue
         u = rng.uniform()
         if u < MIX_ANYWHERE:
             above = rng.uniform(0.002, glottis_to_carina_m + 0.01)
@@ -66,10 +91,14 @@ def _stations(rng: np.random.Generator, count: int, glottis_to_carina_m: float) 
 
 
 def generate(
-    frames: int, seed_count: int, size_px: int = 256, first_seed: int = TRAIN_SEED_BASE
+    frames: int,
+    seed_count: int,
+    size_px: int = 256,
+    first_seed: int = TRAIN_SEED_BASE,
+    oesophagus_fraction: float = MIX_OESOPHAGUS,
 ) -> dict[str, np.ndarray]:
     """Render ``frames`` training frames over ``seed_count`` seeds (from ``first_seed``) of
-    each built-in airway."""
+    each built-in airway, ``oesophagus_fraction`` of them in the oesophagus."""
     if not TRAIN_SEED_BASE <= first_seed <= TRAIN_SEED_MAX - seed_count + 1:
         raise ValueError(
             f"training seeds must lie in {TRAIN_SEED_BASE}..{TRAIN_SEED_MAX} "
@@ -87,7 +116,13 @@ def generate(
             seed = first_seed + k
             rng = np.random.default_rng(seed)
             g = build_geometry(airway_for_seed(airway, seed, 0.6))
-            raw = _stations(rng, per_sequence, g.carina_s_m - g.glottis_s_m)
+            raw = _stations(
+                rng,
+                per_sequence,
+                g.carina_s_m - g.glottis_s_m,
+                g.branch("oesophagus").length_m,
+                oesophagus_fraction,
+            )
             stations = [
                 Station(st.path, g.carina_s_m + st.s_m) if st.path == "main" else st for st in raw
             ]
@@ -232,6 +267,7 @@ def main(
     as_json: bool,
     first_seed: int = TRAIN_SEED_BASE,
     init: Path | None = None,
+    oesophagus_fraction: float = MIX_OESOPHAGUS,
 ) -> int:
     """Render (or reuse) frames and train. ``data``: npz files; those that exist are reused,
     the first missing one receives the frames rendered now. ``epochs`` 0: render only."""
@@ -244,7 +280,9 @@ def main(
         arrays = load_data(existing)
     else:
         try:
-            arrays = generate(frames, seeds, first_seed=first_seed)
+            arrays = generate(
+                frames, seeds, first_seed=first_seed, oesophagus_fraction=oesophagus_fraction
+            )
         except ValueError as exc:
             print(f"bris perception train: {exc}", file=sys.stderr)
             return 2

@@ -27,6 +27,7 @@ from bris.services.perception.core import (
     find_carina,
     lumen_centre,
     ring_depth,
+    shallow_openings,
 )
 
 SIZE = 128
@@ -332,6 +333,68 @@ def test_a_fork_nearer_the_incisors_than_any_carina_is_not_the_carina() -> None:
     assert near.zone is not Zone.II
     deep = PerceptionCore(PerceptionParams(), metric=True).assess(fork, (SIZE, SIZE), 0.21)
     assert deep.carina_detected and deep.carina_distance_m == pytest.approx(0.03, abs=0.002)
+
+
+def capped_tube_as_read(cap_m: float, radius_m: float = 0.008) -> np.ndarray:
+    """A tube capped ``cap_m`` ahead as ``tiny`` read it in the oesophagus: the near-lit cap
+    a little nearer than it is, the rim around it a little deeper - a ring, split by two
+    darker gaps into two "openings" 6 mm deeper than the "ridge" at the cap's centre."""
+    f = 0.5 * SIZE / math.tan(math.radians(0.5 * FOVY_DEG))
+    y, x = np.mgrid[0:SIZE, 0:SIZE].astype(np.float64)
+    c = 0.5 * (SIZE - 1)
+    dx, dy = (x - c) / f, (y - c) / f
+    wall = radius_m / np.maximum(np.hypot(dx, dy), 1e-9)
+    r = np.hypot(dx, dy) * cap_m / radius_m  # where the ray meets the cap, of the radius
+    arcs = (r > 0.55) & (r < 0.95) & (np.abs(dx) > 0.4 * np.abs(dy))  # gaps above and below
+    cap = np.where(arcs, cap_m + 0.004, cap_m - 0.002)
+    return np.where(wall < cap_m, wall, cap).astype(np.float32)
+
+
+def test_a_capped_tube_end_read_as_a_ring_is_no_carina() -> None:
+    """The oesophagus' capped end as ``tiny`` read it passes the two-openings test (it was a
+    carina 6 mm away, Zone III, in a trial) but its openings are no bronchi: too shallow."""
+    depth = capped_tube_as_read(0.008)
+    raw = find_carina(depth, CarinaParams())
+    assert raw.detected and raw.confidence > 0.5  # the detector alone is fooled
+    assert (raw.opening_depth - raw.ridge_depth) * 1000 == pytest.approx(6.0, abs=1.0)
+    ring = DepthMap(depth, metric=True)
+    got = PerceptionCore(PerceptionParams(), metric=True).assess(ring, (SIZE, SIZE), None)
+    assert not got.carina_detected and got.carina_distance_m is None
+    assert got.zone is not Zone.III and got.cue is not Cue.ADVANCE
+    off = PerceptionParams(carina=CarinaParams(min_opening_depth_m=0.0))
+    fooled = PerceptionCore(off, metric=True).assess(ring, (SIZE, SIZE), None)
+    assert fooled.carina_detected and fooled.zone is Zone.III  # what the rule prevents
+
+
+@pytest.mark.parametrize("cap_mm", [6.0, 12.0, 30.0])
+def test_a_true_capped_tube_end_is_one_surface_not_a_carina(cap_mm: float) -> None:
+    radius = 0.008
+    f = 0.5 * SIZE / math.tan(math.radians(0.5 * FOVY_DEG))
+    y, x = np.mgrid[0:SIZE, 0:SIZE].astype(np.float64)
+    tan_phi = np.hypot(x - 0.5 * (SIZE - 1), y - 0.5 * (SIZE - 1)) / f
+    depth = np.minimum(radius / np.maximum(tan_phi, 1e-9), cap_mm / 1000).astype(np.float32)
+    assert not find_carina(depth, CarinaParams()).detected
+    got = PerceptionCore(PerceptionParams(), metric=True).assess(
+        DepthMap(depth, metric=True), (SIZE, SIZE), 0.21
+    )
+    assert not got.carina_detected and got.carina_distance_m is None
+
+
+@pytest.mark.parametrize("distance_mm", [5.0, 8.0, 15.0])
+def test_a_near_carina_keeps_its_deep_openings(distance_mm: float) -> None:
+    depth = airway_depth(distance_mm / 1000, 0.009)  # openings 3 cm deep beyond the ridge
+    core = PerceptionCore(PerceptionParams(), metric=True)
+    got = core.assess(DepthMap(depth, metric=True), (SIZE, SIZE), None)
+    assert got.carina_detected and got.carina_distance_m is not None
+    assert got.carina_distance_m * 1000 == pytest.approx(distance_mm, rel=0.15)
+
+
+def test_shallow_openings_only_near_the_ridge() -> None:
+    p = CarinaParams()
+    near, far = 0.5 * p.opening_check_below_m, 1.5 * p.opening_check_below_m
+    assert shallow_openings(near, 0.5 * p.min_opening_depth_m, p)
+    assert not shallow_openings(near, 1.5 * p.min_opening_depth_m, p)
+    assert not shallow_openings(far, 0.5 * p.min_opening_depth_m, p)  # far: the rule is off
 
 
 def test_metric_backend_distance_is_the_ridge_depth() -> None:

@@ -137,6 +137,93 @@ def test_insertions_start_in_the_pharynx() -> None:
     )
 
 
+def test_oesophagus_frames_count_apart_and_any_carina_or_zone_ii_iii_is_false() -> None:
+    from dataclasses import replace
+
+    from bris.services.perception.evaluate import false_carina
+
+    def oes(called: Zone, estimate_mm: float | None = None, **kw: object) -> FrameResult:
+        r = replace(result(60.0, estimate_mm, Zone.UNKNOWN, called), in_oesophagus=True)
+        return replace(r, **kw)  # type: ignore[arg-type]
+
+    frames = [
+        oes(Zone.I, confidence=0.6),  # a lumen ahead: fine
+        oes(Zone.UNKNOWN),
+        oes(Zone.II, confidence=0.4),  # Zone II, not confident
+        oes(Zone.II, carina_detected=True, confidence=0.75),  # a confident false carina
+        oes(Zone.III, 5.0, carina_detected=True, confidence=0.81),
+        oes(Zone.I, 70.0, confidence=0.1),  # a distance is a carina reported
+    ]
+    assert [false_carina(r) for r in frames] == [False, False, True, True, True, True]
+    trachea = [result(30.0, 31.0, Zone.II, Zone.II), result(80.0, 82.0, Zone.I, Zone.I)]
+    s = summarise(trachea + frames)
+    assert s["oesophagus_frames"] == 6
+    assert s["oesophagus_false_carina"] == pytest.approx(4 / 6, abs=1e-4)
+    assert s["oesophagus_carina"] == 3
+    assert (s["oesophagus_zone_ii"], s["oesophagus_zone_iii"]) == (2, 1)
+    assert s["oesophagus_confident"] == 2  # at the default min_advance_confidence, 0.5
+    assert summarise(trachea + frames, confident_at=0.3)["oesophagus_confident"] == 3
+    # the other figures are the trachea's alone, as without the oesophagus frames
+    alone = summarise(trachea)
+    for key in ("frames", "zone_accuracy", "mae_mm", "zone_confusion", "lumen_error_px"):
+        assert s[key] == alone[key]
+    assert alone["oesophagus_frames"] == 0 and alone["oesophagus_false_carina"] is None
+
+
+def test_the_oesophagus_run_is_scored_only_in_the_oesophagus(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from dataclasses import replace
+    from typing import Any
+
+    from bris.services.perception import evaluate as ev
+
+    pharynx = replace(result(150.0, None, Zone.I, Zone.I), supraglottic=True)
+    runs = {
+        "main": [pharynx, result(30.0, 31.0, Zone.II, Zone.II)],
+        # the misplaced run starts with the same pharynx stations: scored once, in "main"
+        "oes": [pharynx, replace(result(60.0, None, Zone.UNKNOWN, Zone.II), in_oesophagus=True)],
+    }
+
+    def sequence(airway: str, seed: int, cache: Any, oesophagus: bool = False) -> list[str]:
+        return ["oes" if oesophagus else "main"]
+
+    monkeypatch.setattr(ev, "_sequence", sequence)
+    monkeypatch.setattr(ev, "run_sequence", lambda samples, backend, params: runs[samples[0]])
+    monkeypatch.setattr(ev, "make_backend", lambda name: None)
+    report = ev.evaluate(["standard"], "oracle", [0, 1])
+    assert report["frames"] == 4 and report["supraglottic_frames"] == 2
+    assert report["oesophagus_frames"] == 2 and report["oesophagus_false_carina"] == 1.0
+    per_airway = report["per_airway"]
+    assert isinstance(per_airway, dict)
+    assert per_airway["standard"]["oesophagus_frames"] == 2
+
+
+def test_oesophagus_runs_from_the_pharynx_to_its_cap() -> None:
+    from types import SimpleNamespace
+    from typing import Any
+
+    from bris.services.perception.dataset import (
+        OESOPHAGUS_CAP_CLEARANCE_M,
+        PHARYNX_HIGH_M,
+        oesophagus_stations,
+    )
+
+    branch = SimpleNamespace(length_m=0.08)
+    geometry = SimpleNamespace(glottis_s_m=0.14, carina_s_m=0.26, branch=lambda name: branch)
+    world: Any = SimpleNamespace(geometry=geometry)
+    stations = oesophagus_stations(world, 0.002)
+    above = [st for st in stations if st.path == "main"]
+    down = [st.s_m for st in stations if st.path == "oesophagus"]
+    assert [st.path for st in stations] == ["main"] * len(above) + ["oesophagus"] * len(down)
+    assert min(st.s_m for st in above) == pytest.approx(geometry.glottis_s_m - PHARYNX_HIGH_M)
+    assert max(st.s_m for st in above) < geometry.glottis_s_m
+    assert down[0] == 0.0 and down == sorted(down)
+    assert down[-1] == pytest.approx(branch.length_m - OESOPHAGUS_CAP_CLEARANCE_M)
+    assert len(down) == round((branch.length_m - OESOPHAGUS_CAP_CLEARANCE_M) / 0.002) + 1
+    assert not [st for st in oesophagus_stations(world, 0.002, pharynx=False) if st.path == "main"]
+
+
 def test_eval_default_seeds_are_the_held_out_ones() -> None:
     from bris.services.perception.evaluate import HELD_OUT_SEEDS, LOOKED_AT_SEEDS
     from bris.services.perception.train import TRAIN_SEED_BASE, TRAIN_SEED_MAX

@@ -14,7 +14,9 @@ from bris.services.perception.model import INPUT_PX, OUTPUT_PX
 
 def test_poses_cover_the_far_band_and_the_pharynx() -> None:
     glottis_to_carina = 0.12
-    stations = train._stations(np.random.default_rng(0), 4000, glottis_to_carina)
+    stations = train._stations(
+        np.random.default_rng(0), 4000, glottis_to_carina, oesophagus_fraction=0.0
+    )
     above = np.array([-st.s_m for st in stations if st.path == "main"])
     bronchi = [st for st in stations if st.path != "main"]
     lo, hi = train.FAR_BAND_M
@@ -30,6 +32,23 @@ def test_poses_cover_the_far_band_and_the_pharynx() -> None:
     share = 1.0 - train.MIX_ANYWHERE - train.MIX_FAR_BAND - train.MIX_PHARYNX
     assert len(bronchi) / len(stations) == pytest.approx(share, abs=0.03)
     assert {st.path for st in bronchi} == {"right_bronchus", "left_bronchus"}
+
+
+def test_oesophagus_poses_run_to_its_cap_and_leave_the_mix_in_proportion() -> None:
+    from bris.services.perception.dataset import OESOPHAGUS_CAP_CLEARANCE_M
+
+    rng = np.random.default_rng(0)
+    stations = train._stations(rng, 4000, 0.12, oesophagus_length_m=0.09, oesophagus_fraction=0.3)
+    down = np.array([st.s_m for st in stations if st.path == "oesophagus"])
+    assert len(down) / len(stations) == pytest.approx(0.3, abs=0.03)
+    assert down.min() >= 0.0 and down.max() <= 0.09 - OESOPHAGUS_CAP_CLEARANCE_M
+    assert down.max() > 0.08  # the capped end itself is in the set, where tiny went wrong
+    rest = [st for st in stations if st.path != "oesophagus"]
+    bronchi = sum(1 for st in rest if st.path != "main")
+    share = 1.0 - train.MIX_ANYWHERE - train.MIX_FAR_BAND - train.MIX_PHARYNX
+    assert bronchi / len(rest) == pytest.approx(share, abs=0.03)
+    with pytest.raises(ValueError, match="oesophagus fraction"):
+        train._stations(rng, 1, 0.12, oesophagus_fraction=1.5)
 
 
 @pytest.mark.parametrize("first_seed", [0, 999, 1995, 2000])
