@@ -1,7 +1,11 @@
 """``bris bench mpc``: the real-time iteration against a full IPOPT solve, same problems.
 
 Closed-loop episodes of 50 periods (1 s) in which the learned model is the plant, each from
-the same start (the model's mean state) with a cold solver: a tip reference (a 4 mm circle
+the same start (the model's mean state) with a cold solver, the RTI run as the service runs
+it — the feedback phase on a preparation made the period before (a full solve when there is
+none: an episode's first period), then the next period's preparation; ``rti_*`` time both
+phases of a period together (the MPC step of the budget), ``rti_feedback_*`` the feedback
+alone (what the command waits for): a tip reference (a 4 mm circle
 at one turn per 4 s, around the start, each episode 72° further round, in the plane normal
 to the lumen axis) inside a
 straight synthetic lumen (radius 5 mm, so the 2 mm wall margin makes the keep-in-lumen
@@ -36,7 +40,7 @@ import numpy as np
 from bris.services.dynamics.export import LATENT_DIM, ResidualMlp, random_residual_mlp
 from bris.services.mpc.core import ControllerConfig
 from bris.services.mpc.model import NumpyModel
-from bris.services.mpc.problem import Lumen, MpcConfig, Reference, lumen_stages
+from bris.services.mpc.problem import Lumen, LumenStages, MpcConfig, Reference, lumen_stages
 from bris.services.mpc.reference import camera_rotation, tendon_sides
 from bris.services.mpc.rti import RtiSolver, TendonPrior, objective
 from bris.services.mpc.symbolic import IpoptSolver
@@ -86,6 +90,21 @@ def circle_reference(
     return Reference(p, v)
 
 
+def _stages(
+    rti: RtiSolver, lumen: Lumen | None, x: np.ndarray, cfg: MpcConfig
+) -> LumenStages | None:
+    """The lumen data for the next solve's stages: the plan's prediction, shifted."""
+    if lumen is None:
+        return None
+    traj = rti.trajectory
+    pred = (
+        np.tile(x[:3], (cfg.horizon, 1))
+        if traj is None
+        else np.vstack([traj[0][2:, :3], traj[0][-1:, :3]])
+    )
+    return lumen_stages(lumen, pred, cfg.limits.lumen_margin_m)
+
+
 def run(
     *,
     steps: int,
@@ -120,6 +139,7 @@ def run(
     u_prev = cfg.u_rest()
     guess = np.tile(u_prev, (cfg.horizon, 1))
     wall, cpu_t, wall_ip, gaps, costs_rti, costs_ip, errors = [], [], [], [], [], [], []
+    feedback_wall: list[float] = []
     failures = 0
     cold: list[bool] = []
     start = x.copy()
@@ -129,18 +149,14 @@ def run(
             rti.reset()
         phase_s = (k // EPISODE_STEPS) * CIRCLE_PERIOD_S / 5.0  # each episode 72° further
         ref = circle_reference(centre, e1, e2, phase_s + (k % EPISODE_STEPS) * cfg.dt_s, cfg)
-        traj = rti.trajectory
-        pred = (
-            np.tile(x[:3], (cfg.horizon, 1))
-            if traj is None
-            else np.vstack([traj[0][2:, :3], traj[0][-1:, :3]])
-        )
-        stages = None if lumen is None else lumen_stages(lumen, pred, cfg.limits.lumen_margin_m)
+        stages = _stages(rti, lumen, x, cfg)
         t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
-        res = rti.solve(x, u_prev, ref, stages, prior)
+        split = rti.prepared_for(u_prev)  # as the service: the feedback on a preparation
+        res = rti.feedback(x, ref) if split else rti.solve(x, u_prev, ref, stages, prior)
         c1, t1 = time.thread_time_ns(), time.perf_counter_ns()
-        wall.append((t1 - t0) / 1e6)
-        cpu_t.append((c1 - c0) / 1e6)
+        if split:
+            feedback_wall.append((t1 - t0) / 1e6)
+        period_wall, period_cpu = (t1 - t0) / 1e6, (c1 - c0) / 1e6
         if k % ipopt_every == 0:
             t2 = time.perf_counter_ns()
             c = rti.correction
@@ -167,6 +183,13 @@ def run(
         if rti.correction is not None:
             x = x + rti.correction @ (res.u[0] - np.clip(u_prev, cfg.u_lower(), cfg.u_upper()))
         u_prev = res.u[0]
+        # the next period's preparation: part of this period's work, not of its latency
+        stages_next = _stages(rti, lumen, x, cfg)  # untimed, as the solve's own above
+        t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
+        rti.prepare(u_prev, stages_next, prior)
+        c1, t1 = time.thread_time_ns(), time.perf_counter_ns()
+        wall.append(period_wall + (t1 - t0) / 1e6)
+        cpu_t.append(period_cpu + (c1 - c0) / 1e6)
         if k % ipopt_every == 0 and (k // ipopt_every) % 5 == 0:
             print(
                 f"step {k + 1}/{steps}: rti {wall[-1]:.2f} ms, ipopt {wall_ip[-1]:.0f} ms, "
@@ -180,6 +203,8 @@ def run(
         "rti_cpu_p50_ms": float(pct(cpu_t, 50)),
         "rti_cpu_p99_ms": float(pct(cpu_t, 99)),
         "rti_max_ms": float(np.max(wall)),
+        "rti_feedback_p50_ms": float(pct(feedback_wall, 50)) if feedback_wall else None,
+        "rti_feedback_p99_ms": float(pct(feedback_wall, 99)) if feedback_wall else None,
         "ipopt_p50_ms": float(pct(wall_ip, 50)),
         "ipopt_p99_ms": float(pct(wall_ip, 99)),
         "cost_gap": float(np.mean(gaps)),

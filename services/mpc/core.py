@@ -135,6 +135,7 @@ class MpcCore:
     _released: bool = True
     _solver: RtiSolver | None = None
     _numpy_model: NumpyModel | None = None
+    _rotation: np.ndarray | None = None  # camera_rotation of the newest frame, once computed
 
     def __post_init__(self) -> None:
         mpc = self.config.mpc
@@ -155,6 +156,7 @@ class MpcCore:
         self._history.append(points)
         self._backbone = _Stamped(points, recv_ns)
         frame = self._frame.update(points)
+        self._rotation = None
         with contextlib.suppress(ValueError):  # a backbone of coincident points: no tangent
             self.proximal_up.update(proximal_tangent(frame))
             self._frame_backbone = frame
@@ -202,27 +204,63 @@ class MpcCore:
             or not self._fresh(backbone.recv_ns, now_ns, cfg.sensor_stale_s)
         ):
             return Proposal(MpcStatus.FALLBACK, None, True)
-        z = np.asarray(self.model.encoder(np.stack(self._history)), dtype=float).reshape(-1)
-        self._numpy_model.set_latent(z)
         x0 = tip.value
         if preview is not None:
             ref = preview
         else:
             assert self._reference is not None
             ref = self.reference(self._reference, x0, backbone.value)
-        lumen = self.lumen_for(x0)
         u_prev = self._u_last if self._u_last is not None else self.config.mpc.u_rest()
-        result = self._solver.solve(x0, u_prev, ref, lumen, self.tendon_prior())
+        if self._solver.prepared_for(u_prev):  # the feedback phase only
+            return Proposal(None, self._solver.feedback(x0, ref), True)
+        self._set_latent()
+        result = self._solver.solve(x0, u_prev, ref, self.lumen_for(x0), self.tendon_prior())
         return Proposal(None, result, True)
+
+    def prepare(self) -> bool:
+        """The next period's preparation phase, once this period's command is out: the
+        latent from the backbone history, the plan shifted and linearised at its predicted
+        state (:meth:`RtiSolver.prepare`), so the next :meth:`solve` is only the feedback.
+        Nothing (False) unless a solve left a plan and a command is in force. The latent
+        and the camera frame the tendon prior uses are this period's: one period old when
+        the feedback runs (both change slowly against 20 ms)."""
+        solver = self._solver
+        if (
+            solver is None
+            or self._numpy_model is None
+            or self._u_last is None
+            or solver.trajectory is None
+            or len(self._history) < HISTORY_FRAMES
+        ):
+            return False
+        self._set_latent()
+        traj = solver.trajectory
+        assert traj is not None
+        return solver.prepare(self._u_last, self.lumen_for(traj[0][1]), self.tendon_prior())
+
+    def _set_latent(self) -> None:
+        assert self.model is not None and self._numpy_model is not None
+        z = np.asarray(self.model.encoder(np.stack(self._history)), dtype=float).reshape(-1)
+        self._numpy_model.set_latent(z)
 
     def tendon_prior(self) -> TendonPrior | None:
         """The tendons' sides in the rig frame now, where the floor is on and the camera
         frame known (from :meth:`on_backbone`)."""
         floor = self.config.mpc.tendon_gain_floor_m_nm
-        up, frame = self.proximal_up.up, self._frame_backbone
-        if floor <= 0.0 or up is None or frame is None:
+        rotation = self._camera_rotation()
+        if floor <= 0.0 or rotation is None:
             return None
-        return TendonPrior(tendon_sides(camera_rotation(frame, up)), floor)
+        return TendonPrior(tendon_sides(rotation), floor)
+
+    def _camera_rotation(self) -> np.ndarray | None:
+        """The camera frame from the newest backbone (once per backbone: the reference and
+        the prior both need it); None before a backbone came through :meth:`on_backbone`."""
+        up, frame = self.proximal_up.up, self._frame_backbone
+        if up is None or frame is None:
+            return None
+        if self._rotation is None:
+            self._rotation = camera_rotation(frame, up)
+        return self._rotation
 
     def reference(
         self, reference: TipReferenceInput, x0: np.ndarray, backbone_m: np.ndarray
@@ -233,11 +271,11 @@ class MpcCore:
         assert reference.velocity_m_s is not None
         v = np.asarray(reference.velocity_m_s, dtype=float)
         if reference.frame_id == CAMERA_FRAME:
-            up, frame = self.proximal_up.up, self._frame_backbone
-            if up is None or frame is None:  # a backbone given directly, not through on_backbone
+            rotation = self._camera_rotation()
+            if rotation is None:  # a backbone given directly, not through on_backbone
                 frame = smooth_backbone(backbone_m, self.config.frame_fit_degree)
-                up = self.proximal_up.update(proximal_tangent(frame))
-            v = camera_rotation(frame, up) @ v
+                rotation = camera_rotation(frame, self.proximal_up.update(proximal_tangent(frame)))
+            v = rotation @ v
         return self._tracker.velocity(v, x0[:3])
 
     def lumen_for(self, x0: np.ndarray) -> LumenStages | None:

@@ -8,6 +8,15 @@ and solve the dense QP of the Gauss–Newton model of :mod:`bris.services.mpc.pr
 DAQP (dual active set, dense, in C); then take the full step. Decision variables are scaled
 (δu by the input's σ, slacks by their unit) so the QP is well conditioned.
 
+The iteration splits as RTI does (Diehl's *preparation* and *feedback* phases), so the
+command does not wait for the linearisation: :meth:`RtiSolver.prepare`, run once the
+period's command is out, shifts the plan, linearises at the *predicted* state and condenses;
+:meth:`RtiSolver.feedback`, when the next measurement arrives, only moves the condensed
+prediction to the measured state (it is affine in the state and in the disturbance
+estimate's change: sensitivities kept from the condensing) and solves the QP.
+:meth:`RtiSolver.solve` is both at once, at the measured state (a cold start, or whenever no
+preparation fits).
+
 :func:`objective` is the exact (nonlinear, rolled-out) cost of an input sequence: what
 :mod:`bris.services.mpc.symbolic`'s IPOPT solve minimises too, so the two are comparable.
 """
@@ -148,6 +157,19 @@ class RtiResult:
         return self.qp_status >= 1
 
 
+@dataclass(frozen=True)
+class Prepared:
+    """One period's preparation: the plan shifted and linearised, the QP condensed at its
+    predicted first state ``x_bar[0]``; what the feedback adds is the measurement."""
+
+    x_bar: np.ndarray  # (N + 1, 6)
+    u_bar: np.ndarray  # (N, 5)
+    u_prev: np.ndarray  # (5,) the input in force, clipped: the feedback must be given it
+    d: np.ndarray  # (6,) the disturbance estimate inside ``qp.c_bar``
+    qp: CondensedQp
+    lumen: LumenStages | None
+
+
 class RtiSolver:
     """Multiple-shooting RTI, condensed, for one model and config; ``solve`` each period.
 
@@ -165,13 +187,23 @@ class RtiSolver:
         self._u: np.ndarray | None = None
         self._x: np.ndarray | None = None
         self._d = np.zeros(STATE_DIM)
-        #: the last solve's :class:`TendonPrior` correction ``C`` (None: no prior)
+        self._prepared: Prepared | None = None
+        #: the last preparation's :class:`TendonPrior` correction ``C`` (None: no prior)
         self.correction: np.ndarray | None = None
 
     def reset(self) -> None:
         self._u = None
         self._x = None
         self._d = np.zeros(STATE_DIM)
+        self._prepared = None
+
+    def prepared_for(self, u_prev: np.ndarray) -> bool:
+        """Whether a preparation waits that was made for this input in force."""
+        p = self._prepared
+        cfg = self.config
+        return p is not None and np.array_equal(
+            p.u_prev, np.clip(u_prev, cfg.u_lower(), cfg.u_upper())
+        )
 
     @property
     def disturbance(self) -> np.ndarray:
@@ -208,27 +240,52 @@ class RtiSolver:
             x[0] = x0
         return x, u
 
-    def solve(
+    def prepare(
         self,
-        x0: np.ndarray,
         u_prev: np.ndarray,
-        ref: Reference,
         lumen: LumenStages | None = None,
         prior: TendonPrior | None = None,
-    ) -> RtiResult:
+        *,
+        x0: np.ndarray | None = None,
+    ) -> bool:
+        """The preparation phase for the next period (the model's latent already set): the
+        last plan shifted one stage, or — given ``x0`` — the warm start from it (the first
+        time: ``u_prev`` held and rolled out). False (nothing prepared) without a plan and
+        without ``x0``."""
         cfg = self.config
-        n, nu = cfg.horizon, INPUT_DIM
+        self._prepared = None
+        if x0 is None and self._x is None:
+            return False
         u_prev = np.clip(u_prev, cfg.u_lower(), cfg.u_upper())
-        self._update_disturbance(x0)
+        if x0 is None:
+            assert self._x is not None
+            x0 = self._x[1]  # the plan's prediction of the next state
         x_bar, u_bar = self.warm_start(x0, u_prev)
         lin = self.model.linearise(x_bar[:-1], u_bar)
-        # C at the measured state (and the first planned input): stage 0 of the batch
+        # C at the (predicted) first state and the first planned input: stage 0 of the batch
         self.correction = None if prior is None else prior.correction(lin.b[0], cfg.dt_s)
         if self.correction is not None:
             lin = corrected(lin, self.correction, u_bar, u_prev)
-        if self.config.disturbance_gain > 0.0:  # x[k+1] = f(x[k], z, u[k]) + d
-            lin = Linearisation(f=lin.f + self._d, a=lin.a, b=lin.b, b_prev=lin.b_prev)
-        qp = self._qp.build(lin, x0, x_bar=x_bar, u_bar=u_bar, u_prev=u_prev, ref=ref, lumen=lumen)
+        d = self._d.copy()
+        if cfg.disturbance_gain > 0.0:  # x[k+1] = f(x[k], z, u[k]) + d
+            lin = Linearisation(f=lin.f + d, a=lin.a, b=lin.b, b_prev=lin.b_prev)
+        qp = self._qp.condense(lin, x_bar=x_bar, u_bar=u_bar, u_prev=u_prev)
+        self._prepared = Prepared(x_bar, u_bar, u_prev, d, qp, lumen)
+        return True
+
+    def feedback(self, x0: np.ndarray, ref: Reference) -> RtiResult:
+        """The feedback phase: the prepared QP at the measured state ``x0``, solved, and the
+        full step taken. Needs a :meth:`prepare` since the last feedback."""
+        prepared, self._prepared = self._prepared, None
+        if prepared is None:
+            raise RuntimeError("feedback without a preparation")
+        cfg = self.config
+        n, nu = cfg.horizon, INPUT_DIM
+        self._update_disturbance(x0)
+        condensed = prepared.qp
+        c = condensed.at(x0, self._d - prepared.d)
+        qp = self._qp.build_at(condensed, c, ref=ref, lumen=prepared.lumen)
+        u_bar = prepared.u_bar
         y, fval, status, info = daqp.solve(qp.h, qp.f, qp.a, qp.upper, qp.lower)
         iterations = int(info.get("iterations", 0)) if isinstance(info, dict) else 0
         zeros = np.zeros(n)
@@ -255,6 +312,49 @@ class RtiSolver:
             lumen_slack_m=lumen_slack,
             speed_slack_m_s=speed_slack,
         )
+
+    def solve(
+        self,
+        x0: np.ndarray,
+        u_prev: np.ndarray,
+        ref: Reference,
+        lumen: LumenStages | None = None,
+        prior: TendonPrior | None = None,
+    ) -> RtiResult:
+        """Both phases at the measured state: linearised at ``x0`` itself."""
+        self.prepare(u_prev, lumen, prior, x0=x0)
+        return self.feedback(x0, ref)
+
+
+@dataclass(frozen=True)
+class CondensedQp:
+    """The part of the condensed QP fixed before the measurement: the linearisation's
+    ``f`` and ``A`` along the plan (for the prediction from the measured state), the
+    prediction's input matrix, the Hessian's input block, the fixed parts of the gradient
+    and cost, the bounds on δu/σ."""
+
+    f: np.ndarray  # (N, 6): f(x̄[k], ū[k]) (+ the disturbance estimate prepared with)
+    a: np.ndarray  # (N, 6, 6)
+    x_bar: np.ndarray  # (N + 1, 6)
+    g: np.ndarray  # (N·6, N·5), scaled
+    j_track: np.ndarray  # (N·6, N·5): g, rows weighted
+    h_u: np.ndarray  # (N·5, N·5)
+    f_fixed: np.ndarray  # (N·5,): effort and smoothness gradient
+    cost_fixed: float
+    lower: np.ndarray  # (N·5,)
+    upper: np.ndarray
+    rate_bar: np.ndarray  # (N·5,): the warm start's input steps
+
+    def at(self, x0: np.ndarray, dd: np.ndarray) -> np.ndarray:
+        """The condensed prediction ``c`` ``(N, 6)`` at δu = 0 from the measured state
+        ``x0``, every step moved by ``dd`` (the disturbance estimate's change since the
+        preparation): ``c[k] = f_k + dd + A_k (c[k−1] − x̄[k])``, ``c[−1] = x0``."""
+        c = np.empty_like(self.f)
+        prev = x0
+        for k in range(len(self.f)):
+            c[k] = self.f[k] + dd + self.a[k] @ (prev - self.x_bar[k])
+            prev = c[k]
+        return c
 
 
 @dataclass(frozen=True)
@@ -308,6 +408,50 @@ class QpBuilder:
         self.rows_scale = (sqrt_w[:, None] / state_sigma[None, :]).reshape(-1)  # (N·6,)
         self.u_lo, self.u_hi = cfg.u_lower(), cfg.u_upper()
 
+    def condense(
+        self,
+        lin: Linearisation,
+        *,
+        x_bar: np.ndarray,
+        u_bar: np.ndarray,
+        u_prev: np.ndarray,
+    ) -> CondensedQp:
+        """Everything of the QP that does not depend on the measured state: the condensed
+        prediction at ``x0 = x_bar[0]``, its sensitivities, the Hessian, the bounds."""
+        cfg = self.cfg
+        n, nuu = self.n, self.nuu
+        nu, nx = INPUT_DIM, STATE_DIM
+        # condensing: x[k+1] = f_k + A_k (x[k] − x̄[k]) + B_k δu[k]; the part free of δu
+        # (``c``) waits for the measured x[0] (:meth:`CondensedQp.at`)
+        g = np.zeros((n, nx, nuu))
+        g[0, :, :nu] = lin.b[0]
+        for k in range(1, n):
+            g[k, :, : k * nu] = lin.a[k] @ g[k - 1, :, : k * nu]
+            g[k, :, k * nu : (k + 1) * nu] = lin.b[k]
+            if lin.b_prev is not None:
+                g[k, :, (k - 1) * nu : k * nu] += lin.b_prev
+        g2 = g.reshape(n * nx, nuu) * self.u_scale[None, :]
+        j_track = g2 * self.rows_scale[:, None]
+        r_effort = ((u_bar - cfg.u_rest()) / cfg.u_sigma()).reshape(-1)
+        rate_bar = np.diff(np.vstack([u_prev, u_bar]), axis=0).reshape(-1)
+        r_rate = rate_bar / self.du_sigma
+        # simple bounds on δu only (the warm start is in bounds: 0 lies inside)
+        lo = np.minimum(((self.u_lo - u_bar) / cfg.u_sigma()).reshape(-1), 0.0)
+        hi = np.maximum(((self.u_hi - u_bar) / cfg.u_sigma()).reshape(-1), 0.0)
+        return CondensedQp(
+            f=lin.f,
+            a=lin.a,
+            x_bar=x_bar,
+            g=g2,
+            j_track=j_track,
+            h_u=self.h_uu + 2.0 * (j_track.T @ j_track),
+            f_fixed=2.0 * (r_effort + self.j_rate.T @ r_rate),
+            cost_fixed=float(r_effort @ r_effort + r_rate @ r_rate),
+            lower=lo,
+            upper=hi,
+            rate_bar=rate_bar,
+        )
+
     def build(
         self,
         lin: Linearisation,
@@ -319,29 +463,31 @@ class QpBuilder:
         ref: Reference,
         lumen: LumenStages | None,
     ) -> DenseQp:
-        cfg, w = self.cfg, self.cfg.weights
-        n, nuu = self.n, self.nuu
-        nu, nx = INPUT_DIM, STATE_DIM
-        # condensing: x[k+1] = f_k + A_k (x[k] − x̄[k]) + B_k δu[k], x[0] = x0 (measured)
-        c = np.empty((n, nx))
-        g = np.zeros((n, nx, nuu))
-        c[0] = lin.f[0] + lin.a[0] @ (x0 - x_bar[0])
-        g[0, :, :nu] = lin.b[0]
-        for k in range(1, n):
-            c[k] = lin.f[k] + lin.a[k] @ (c[k - 1] - x_bar[k])
-            g[k, :, : k * nu] = lin.a[k] @ g[k - 1, :, : k * nu]
-            g[k, :, k * nu : (k + 1) * nu] = lin.b[k]
-            if lin.b_prev is not None:
-                g[k, :, (k - 1) * nu : k * nu] += lin.b_prev
-        g2 = g.reshape(n * nx, nuu) * self.u_scale[None, :]
+        """The QP linearised along ``x_bar`` at the measured ``x0`` (both phases at once)."""
+        condensed = self.condense(lin, x_bar=x_bar, u_bar=u_bar, u_prev=u_prev)
+        c = condensed.at(x0, np.zeros(STATE_DIM))
+        return self.build_at(condensed, c, ref=ref, lumen=lumen)
+
+    def build_at(
+        self,
+        condensed: CondensedQp,
+        c: np.ndarray,
+        *,
+        ref: Reference,
+        lumen: LumenStages | None,
+    ) -> DenseQp:
+        """The QP of a condensed preparation whose prediction (at the measured state) is
+        ``c`` ``(N, 6)``: tracking terms, the screened soft rows, the assembled matrices."""
+        w = self.cfg.weights
+        cfg = self.cfg
+        nuu = self.nuu
+        nx = STATE_DIM
+        g2 = condensed.g
         x_ref = np.hstack([ref.position_m, ref.velocity_m_s]).reshape(-1)
         r_track = (c.reshape(-1) - x_ref) * self.rows_scale
-        j_track = g2 * self.rows_scale[:, None]
-        r_effort = ((u_bar - cfg.u_rest()) / cfg.u_sigma()).reshape(-1)
-        rate_bar = np.diff(np.vstack([u_prev, u_bar]), axis=0).reshape(-1)
-        r_rate = rate_bar / self.du_sigma
-        f_u = 2.0 * (j_track.T @ r_track + r_effort + self.j_rate.T @ r_rate)
-        cost0 = float(r_track @ r_track + r_effort @ r_effort + r_rate @ r_rate)
+        f_u = 2.0 * (condensed.j_track.T @ r_track) + condensed.f_fixed
+        cost0 = float(r_track @ r_track) + condensed.cost_fixed
+        rate_bar = condensed.rate_bar
 
         # soft rows: tip speed per axis (both signs) and the lumen, screened
         vmax = cfg.limits.tip_speed_m_s
@@ -377,12 +523,9 @@ class QpBuilder:
         n_slack = len(slack_rows)
         nv = nuu + n_slack
         h = np.zeros((nv, nv))
-        h[:nuu, :nuu] = self.h_uu + 2.0 * (j_track.T @ j_track)
+        h[:nuu, :nuu] = condensed.h_u
         h[nuu:, nuu:] = np.eye(n_slack) * (2.0 * w.slack_quadratic)
         f = np.concatenate([f_u, np.zeros(n_slack)])
-        # simple bounds on δu only (the warm start is in bounds: 0 lies inside)
-        lo = np.minimum(((self.u_lo - u_bar) / cfg.u_sigma()).reshape(-1), 0.0)
-        hi = np.maximum(((self.u_hi - u_bar) / cfg.u_sigma()).reshape(-1), 0.0)
         # rate limits; always feasible: u[k] = u_prev meets every bound and rate limit
         a = np.zeros((nuu + soft_rows, nv))
         a[:nuu, :nuu] = self.a_rate
@@ -390,8 +533,8 @@ class QpBuilder:
             a[nuu:, :nuu] = np.vstack(rows_a)
             for j, (rows, unit) in enumerate(slack_rows):
                 a[nuu + np.array(rows), nuu + j] = unit
-        upper = np.concatenate([hi, self.du_max - rate_bar, *rows_hi])
-        lower = np.concatenate([lo, -self.du_max - rate_bar, np.full(soft_rows, -INF)])
+        upper = np.concatenate([condensed.upper, self.du_max - rate_bar, *rows_hi])
+        lower = np.concatenate([condensed.lower, -self.du_max - rate_bar, np.full(soft_rows, -INF)])
         return DenseQp(
             h=h,
             f=f,

@@ -3,7 +3,12 @@
 Each control period the newest ``sense/backbone``, ``sense/tip`` and ``cmd/tip/reference``
 go to :class:`~bris.services.mpc.core.MpcCore`, which solves one real-time iteration of the
 NMPC (timed here with the monotonic clock; over ``control.deadline_s`` → the result is
-discarded, see the core's fallback policy).
+discarded, see the core's fallback policy). The iteration is split: the period's solve is
+the feedback phase on the measurement, and once its requests are out the core prepares the
+next one (:meth:`~bris.services.mpc.core.MpcCore.prepare`: latent, shift, linearisation,
+condensing) — on a backbone trigger ``prepare_delay_s`` later, so that on a small machine the
+supervisor and the driver are not competing with it for the CPU while the command passes
+through them — so the command waits only for the QP; ``solve_time_s`` is the feedback phase.
 
 When a period starts (``trigger``):
 
@@ -83,6 +88,13 @@ class MpcServiceConfig(LoopConfig):
         le=0.01,
         description="after a backbone, how long to wait for the tip state sampled with it",
     )
+    prepare_delay_s: float = Field(
+        default=0.004,
+        ge=0.0,
+        le=0.01,
+        description="after the requests are out, wait this long (or for the next backbone) "
+        "before preparing the next period: the approval and the driver's write go first",
+    )
     control: ControllerConfig = Field(default_factory=ControllerConfig)
 
 
@@ -124,6 +136,7 @@ class MpcNode:
         self._period_ns = period_ns
         self._timer = FallbackTimer(period_ns, round(period_ns * config.fallback_after_periods))
         self._tip_wait_ns = round(config.tip_wait_s * 1e9)
+        self._prepare_delay_ns = round(config.prepare_delay_s * 1e9)
         if not single_thread_blas():
             log.warning("could not limit BLAS to one thread: solves may be slow")
         loaded = load_model(config.artifact or None)
@@ -252,6 +265,9 @@ class MpcNode:
         elapsed_s = (time.perf_counter_ns() - start) / 1e9
         out = core.finish(proposal, 0.0 if self._lockstep else elapsed_s)
         self._publish(out)
+        if self._by_backbone:  # let the supervisor and the driver have the CPU first
+            self._clock.wait_event(self._wake, self._clock.monotonic_ns() + self._prepare_delay_ns)
+        core.prepare()  # the next period's linearisation, off the measurement-to-command path
 
     def _publish(self, out: Output) -> None:
         if out.tendon_torque_nm is not None:

@@ -368,6 +368,7 @@ def run_one(
                     world.set_goal_torque(i, torque)
             if out.insertion_m_s is not None:
                 world.set_insertion_velocity(out.insertion_m_s)
+            core.prepare()  # the next period's preparation phase, as the service runs it
         else:
             assert teleop is not None
             # the ideal operator steers by what the image shows: the camera's true axes (an

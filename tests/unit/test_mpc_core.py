@@ -333,3 +333,46 @@ def test_smooth_backbone_keeps_a_polynomial_and_refuses_bad_input() -> None:
         smooth_backbone(cubic, -1)
     with pytest.raises(ValueError, match="backbone"):
         smooth_backbone(cubic[:, :2], 3)
+
+
+def test_after_prepare_the_next_solve_is_the_feedback_and_a_changed_input_solves_in_full(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    core = MpcCore(ControllerConfig(), _model())
+    solver = core._solver
+    assert solver is not None
+    calls: list[str] = []
+    for name in ("solve", "feedback"):
+        original = getattr(solver, name)
+
+        def spy(*args: object, _f: object = original, _n: str = name) -> object:
+            calls.append(_n)
+            return _f(*args)  # type: ignore[operator]
+
+        monkeypatch.setattr(solver, name, spy)
+    for k in range(8):
+        _feed(core, k)
+        _period(core, k)
+        core.prepare()
+    assert calls[0] == "solve" and set(calls[1:]) == {"feedback"}  # cold once, then split
+    assert core._u_last is not None and solver.prepared_for(core._u_last)
+    calls.clear()
+    _feed(core, 8)
+    assert _period(core, 8).status is MpcStatus.OK
+    assert calls == ["feedback"] and not solver.prepared_for(core._u_last)
+    # a preparation made for one input in force is not used for another
+    assert core.prepare()
+    core._u_last = core._u_last + 0.01
+    calls.clear()
+    _feed(core, 9)
+    assert _period(core, 9).status is MpcStatus.OK
+    assert calls[0] == "solve"
+
+
+def test_prepare_needs_a_plan_and_a_command() -> None:
+    core = MpcCore(ControllerConfig(), _model())
+    assert not core.prepare()  # nothing solved yet
+    for k in range(3):
+        _feed(core, k)
+        _period(core, k)
+    assert not core.prepare()  # history still filling: no plan

@@ -274,3 +274,69 @@ def test_with_the_prior_a_tendon_blind_model_pulls_the_one_on_the_reference_side
     assert solver_prior.correction is not None
     exact = rollout(model, x0, plan.u, u_prev, solver_prior.correction)
     np.testing.assert_allclose(plan.predicted, exact, atol=1e-12)
+
+
+def _planned_solver(cfg: MpcConfig) -> tuple[RtiSolver, np.ndarray, Reference]:
+    """A solver one period into a closed loop (a plan in it), and the reference it tracks."""
+    solver = RtiSolver(_model(_mlp()), cfg)
+    ref = _offset_reference(cfg, np.array([0.002, -0.001, 0.0]))
+    u = solver.solve(np.zeros(6), cfg.u_rest(), ref).u[0]
+    return solver, u, ref
+
+
+@pytest.mark.parametrize("gain", [0.0, 0.3])
+def test_prepare_then_feedback_at_the_predicted_state_is_the_full_solve(gain: float) -> None:
+    cfg = MpcConfig.model_validate({"disturbance_gain": gain})
+    split, u, ref = _planned_solver(cfg)
+    full, _, _ = _planned_solver(cfg)
+    traj = split.trajectory
+    assert traj is not None
+    predicted = traj[0][1]
+    assert split.prepare(u) and split.prepared_for(u)
+    assert not split.prepared_for(u + 0.01)
+    a = split.feedback(predicted, ref)
+    b = full.solve(predicted, u, ref)
+    assert a.solved and b.solved
+    np.testing.assert_allclose(a.u, b.u, atol=1e-10)
+    np.testing.assert_allclose(a.predicted, b.predicted, atol=1e-12)
+    assert not split.prepared_for(u)  # a preparation is used once
+    with pytest.raises(RuntimeError, match="preparation"):
+        split.feedback(predicted, ref)
+
+
+def test_the_condensed_prediction_follows_the_measured_state_and_disturbance() -> None:
+    cfg = MpcConfig()
+    solver, u, _ = _planned_solver(cfg)
+    traj = solver.trajectory
+    assert traj is not None
+    x_bar, u_bar = solver.warm_start(traj[0][1], u)
+    lin = solver.model.linearise(x_bar[:-1], u_bar)
+    condensed = solver._qp.condense(lin, x_bar=x_bar, u_bar=u_bar, u_prev=u)
+    rng = np.random.default_rng(4)
+    dx0 = rng.normal(scale=3e-4, size=6)
+    dd = rng.normal(scale=1e-5, size=6)
+    # the recursion the condensing stands for, from the moved state, every step + dd
+    expected = np.empty((cfg.horizon, 6))
+    x_prev = x_bar[0] + dx0
+    for k in range(cfg.horizon):
+        expected[k] = lin.f[k] + dd + lin.a[k] @ (x_prev - x_bar[k])
+        x_prev = expected[k]
+    c = condensed.at(x_bar[0] + dx0, dd)
+    np.testing.assert_allclose(c, expected, atol=1e-14)
+    assert np.abs(c - condensed.at(x_bar[0], np.zeros(6))).max() > 1e-5  # it did move
+
+
+def test_feedback_off_the_prediction_is_close_to_relinearising_there() -> None:
+    cfg = MpcConfig()
+    split, u, ref = _planned_solver(cfg)
+    full, _, _ = _planned_solver(cfg)
+    traj = split.trajectory
+    assert traj is not None
+    measured = traj[0][1] + np.array([2e-4, -1e-4, 1e-4, 0.0, 0.0, 0.0])  # 0.25 mm off
+    split.prepare(u)
+    _, u_bar = split.warm_start(measured, u)
+    a = split.feedback(measured, ref)
+    b = full.solve(measured, u, ref)
+    step = np.abs(b.u - u_bar).max()
+    assert step > 1e-4  # the solve does move the inputs
+    assert np.abs(a.u - b.u).max() < 0.05 * step
