@@ -100,7 +100,10 @@ services:
 
   supervisor:
     <<: *jetson
-    command: ["run", "supervisor"]
+    # SCHED_FIFO, with the MPC: a command's hops do not wait behind ordinary processes for a
+    # core (docs/safety.md); refused without CAP_SYS_NICE, it runs on with a warning.
+    command: ["run", "supervisor", "--set", "realtime_priority=20"]
+    cap_add: [SYS_NICE]
     volumes:
       - ./deploy/zenoh/jetson-client.json5:/etc/bris/zenoh/client.json5:ro
       - ./deploy/certs/out/supervisor:/etc/bris/tls:ro
@@ -199,8 +202,9 @@ services:
   mpc:
     <<: *jetson
     # Tip reference → tendon and insertion requests (the supervisor approves) at 50 Hz, on
-    # the learned dynamics shipped in the package.
-    command: ["run", "mpc"]
+    # the learned dynamics shipped in the package; SCHED_FIFO as the supervisor.
+    command: ["run", "mpc", "--set", "realtime_priority=20"]
+    cap_add: [SYS_NICE]
     volumes:
       - ./deploy/zenoh/jetson-client.json5:/etc/bris/zenoh/client.json5:ro
       - ./deploy/certs/out/mpc:/etc/bris/tls:ro

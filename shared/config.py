@@ -45,6 +45,13 @@ class ServiceConfig(BaseModel):
     zenoh: ZenohSettings = ZenohSettings()
     health_period_s: float = Field(default=1.0, gt=0.0, le=60.0)
     log_level: str = Field(default="INFO", pattern=r"^(DEBUG|INFO|WARNING|ERROR)$")
+    realtime_priority: int = Field(
+        default=0,
+        ge=0,
+        le=98,
+        description="SCHED_FIFO priority of the whole process (0: the normal scheduler); "
+        "for the control chain on a busy host; needs CAP_SYS_NICE (else a warning)",
+    )
 
 
 class ConfigError(ValueError):

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 import threading
@@ -202,6 +203,23 @@ def run_service(definition: ServiceDefinition[C], argv: Sequence[str] | None = N
     return run_with_config(definition, config)
 
 
+def apply_realtime_priority(priority: int) -> bool:
+    """SCHED_FIFO at ``priority`` for this thread and every thread it starts after (0: leave
+    the scheduler alone). A wake-up then preempts the host's ordinary processes at once, so
+    a command's hop does not wait for a core (docs/safety.md). False, with a warning, where
+    the process may not (no CAP_SYS_NICE, or not Linux): it runs on as before. Not for a
+    process that busy-waits (the Dynamixel SDK polls its port: the tendon driver)."""
+    if priority <= 0:
+        return False
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (AttributeError, OSError) as exc:
+        log.warning("real-time priority %d not applied: %s", priority, exc)
+        return False
+    log.info("running SCHED_FIFO at priority %d", priority)
+    return True
+
+
 def run_with_config(definition: ServiceDefinition[C], config: C) -> int:
     # Signals first: a SIGTERM while Zenoh is still opening must also stop cleanly.
     stop = threading.Event()
@@ -212,6 +230,8 @@ def run_with_config(definition: ServiceDefinition[C], config: C) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
+    # before Zenoh opens: its threads, started later, inherit the policy
+    apply_realtime_priority(config.realtime_priority)
     clock = WallClock()
     source = config.instance or definition.name
     bus = Bus(ZenohTransport(config.zenoh), rig=config.rig, source=source, clock=clock)

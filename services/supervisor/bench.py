@@ -58,6 +58,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from pydantic import ValidationError
 
 from bris.schemas import messages as m
 from bris.schemas.topics import Topics
@@ -66,6 +67,7 @@ from bris.services.sim.wire.pty_device import PtyDevice
 from bris.services.sim.wire.stepper_board import StepperBoard
 from bris.shared.bench.drivers import RegisterEvent, RegisterWatch
 from bris.shared.bus import Bus
+from bris.shared.config import ServiceConfig
 from bris.shared.launch import Launcher
 
 DEFAULT_SECONDS = 10.0
@@ -254,8 +256,14 @@ def _log_file(launcher: Launcher, name: str) -> Path:
     return launcher.log_dir / f"{name}.log"
 
 
-def run(seconds: float, chain_choice: str = "auto", log_dir: Path | None = None) -> dict[str, Any]:
-    """The bench; ``log_dir``: keep the services' logs there (else a temporary folder)."""
+def run(
+    seconds: float,
+    chain_choice: str = "auto",
+    log_dir: Path | None = None,
+    realtime_priority: int = 0,
+) -> dict[str, Any]:
+    """The bench; ``log_dir``: keep the services' logs there (else a temporary folder);
+    ``realtime_priority``: the MPC and the supervisor run SCHED_FIFO at it (``0``: not)."""
     from bris.services.registry import SERVICES
     from bris.services.supervisor import standin
     from bris.services.tendon_driver.core import CURRENT_UNIT_A
@@ -319,9 +327,13 @@ def run(seconds: float, chain_choice: str = "auto", log_dir: Path | None = None)
             launcher.start("tendon-driver", [f"port={devices.dxl_port}"])
             launcher.start("linear-driver", [f"port={devices.board_port}"])
             launcher.start("arm-driver", [])
-            launcher.start("supervisor", [f"policy.expected_services={json.dumps(expected)}"])
+            # the tendon driver never: the Dynamixel SDK busy-waits on its port
+            realtime = [f"realtime_priority={realtime_priority}"]
+            launcher.start(
+                "supervisor", [f"policy.expected_services={json.dumps(expected)}", *realtime]
+            )
             if real_mpc:
-                launcher.start("mpc", [])
+                launcher.start("mpc", realtime)
             else:
                 launcher.processes["mpc"] = subprocess.Popen(
                     standin.command("mpc", launcher.child_zenoh),
@@ -461,6 +473,7 @@ def run(seconds: float, chain_choice: str = "auto", log_dir: Path | None = None)
         "approved_matched": len(rx_ns),
         "estop_trials": len(estop_ns),
         "chain": chain,
+        "realtime_priority": realtime_priority,
         "chain_detail": (
             "backbone → mpc (a period per backbone: the first request after it) → "
             "cmd/tendon/request → supervisor → cmd/tendon/approved → tendon-driver Sync "
@@ -658,13 +671,22 @@ def _estops(
 
 
 def main(
-    as_json: bool, seconds: float | None, chain: str = "auto", log_dir: Path | None = None
+    as_json: bool,
+    seconds: float | None,
+    chain: str = "auto",
+    log_dir: Path | None = None,
+    realtime_priority: int = 0,
 ) -> int:
     seconds = DEFAULT_SECONDS if seconds is None else seconds
     if seconds < MIN_SECONDS:
         print(f"bris bench loop: --seconds must be at least {MIN_SECONDS:.0f}", file=sys.stderr)
         return 2
-    result = run(seconds, chain, log_dir)
+    try:  # the services' own field says what a priority may be
+        ServiceConfig(realtime_priority=realtime_priority)
+    except ValidationError as exc:
+        print(f"bris bench loop: --realtime: {exc.errors()[0]['msg']}", file=sys.stderr)
+        return 2
+    result = run(seconds, chain, log_dir, realtime_priority)
     if as_json:
         clean = {
             k: None if isinstance(v, float) and not math.isfinite(v) else v

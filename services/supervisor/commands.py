@@ -31,6 +31,13 @@ def add_commands(
         help="through the real mpc or the stand-in request publisher (auto: mpc if registered)",
     )
     loop.add_argument("--logs", type=Path, default=None, help="keep the services' logs in DIR")
+    loop.add_argument(
+        "--realtime",
+        type=int,
+        default=0,
+        metavar="PRIORITY",
+        help="run the mpc and the supervisor SCHED_FIFO at PRIORITY (needs CAP_SYS_NICE)",
+    )
     loop.set_defaults(
         handler=lambda a: _call(
             "bris.services.supervisor.bench:main",
@@ -38,6 +45,7 @@ def add_commands(
             seconds=a.seconds,
             chain=a.chain,
             log_dir=a.logs,
+            realtime_priority=a.realtime,
         )
     )
     table = sub.add_parser(

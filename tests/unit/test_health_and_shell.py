@@ -3,18 +3,22 @@
 from __future__ import annotations
 
 import itertools
+import os
+import threading
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import pytest
+from pydantic import ValidationError
 
 from bris.schemas import messages as m
 from bris.schemas.topics import Topics, liveliness_key, liveliness_pattern
 from bris.shared import codec
 from bris.shared.bus import Bus, MemoryNetwork, MemoryTransport, QueueReader, StreamCounters
 from bris.shared.clock import ManualClock
+from bris.shared.config import ServiceConfig
 from bris.shared.health import HealthTracker
-from bris.shared.service import Runtime, ServiceDefinition, ServiceHost
+from bris.shared.service import Runtime, ServiceDefinition, ServiceHost, apply_realtime_priority
 from tests import bus_samples as samples
 from tests.shell_probe_service import NAME, ProbeConfig, ProbeNode
 
@@ -273,3 +277,47 @@ def test_an_instance_name_names_liveliness_health_and_the_runtime(rig: Rig) -> N
     assert report is not None and report.service == "probe-b"
     assert probe(host).runtime.service == "probe-b"
     host.close()
+
+
+def test_realtime_priority_0_leaves_the_scheduler_alone() -> None:
+    before = os.sched_getscheduler(0)
+    assert not apply_realtime_priority(0)
+    assert os.sched_getscheduler(0) == before
+
+
+def test_realtime_priority_makes_the_calling_thread_fifo_or_says_why_not(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    # in a thread of its own: on Linux the policy is per thread, so the test process stays
+    seen: list[tuple[bool, int]] = []
+
+    def apply() -> None:
+        seen.append((apply_realtime_priority(5), os.sched_getscheduler(0)))
+
+    worker = threading.Thread(target=apply)
+    worker.start()
+    worker.join()
+    applied, policy = seen[0]
+    if applied:
+        assert policy == os.SCHED_FIFO
+    else:  # an unprivileged run: a warning, and the thread scheduled as before
+        assert policy == os.SCHED_OTHER
+        assert "real-time priority 5 not applied" in caplog.text
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER
+
+
+def test_a_refused_realtime_priority_is_a_warning_not_a_failure(
+    monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture
+) -> None:
+    def refuse(pid: int, policy: int, param: object) -> None:
+        raise PermissionError("Operation not permitted")
+
+    monkeypatch.setattr(os, "sched_setscheduler", refuse)
+    assert not apply_realtime_priority(10)
+    assert "not applied: Operation not permitted" in caplog.text
+
+
+def test_realtime_priority_is_validated() -> None:
+    with pytest.raises(ValidationError):
+        ServiceConfig(realtime_priority=99)
+    assert ServiceConfig(realtime_priority=20).realtime_priority == 20
