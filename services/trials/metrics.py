@@ -17,7 +17,10 @@ The definitions (the paper's, made exact):
 - **wall contacts**: onsets of FOB–airway contact (a step with contact after one without)
   during navigation; **corrective withdrawals**: counted by the operator; **Zone III
   entries**: onsets of a true Zone III during navigation;
-- **time to intubate**: from entering the approach to completing the arm's retraction.
+- **time to intubate**: from entering the approach to completing the arm's retraction;
+- **FOB closest**: the FOB tip's nearest approach to the carina along the airway during
+  navigation (truth; the oesophagus, which does not lead there, left out): how far a failed
+  trial got.
 """
 
 from __future__ import annotations
@@ -76,6 +79,7 @@ class TrialResult:
     sim_time_s: float
     phase_timeline: list[tuple[float, str]]
     faults: list[str]
+    fob_closest_carina_mm: float | None = None  # None: not navigated (or an older result)
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
@@ -118,6 +122,8 @@ def score(
 
     nav_truth = [(t, s) for t, s in log.truth if log.phase_at(t) in NAVIGATING]
     wall_contacts = _onsets([s.contact_count > 0 for _, s in nav_truth])
+    airway_truth = [s.tip_carina_distance_m for _, s in nav_truth if not s.in_oesophagus]
+    fob_closest_mm = _mm(min(airway_truth)) if airway_truth else None
     zone3 = _onsets([s.zone is Zone.III for _, s in nav_truth])
 
     # The railroading's end: what the system last said, against the truth then.
@@ -180,6 +186,7 @@ def score(
         sim_time_s=sim_time_s,
         phase_timeline=[(round(t, 3), p.value) for t, p in log.phases],
         faults=list(log.faults),
+        fob_closest_carina_mm=fob_closest_mm,
     )
 
 

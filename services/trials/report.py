@@ -108,7 +108,13 @@ def write_report(
     errors = [f"- {e}" for e in summary.get("errors", [])]
     failed = [
         f"- {r.airway} seed {r.seed}: ended in {r.final_phase}, ET "
-        f"{_fmt(r.final_et_carina_mm, '{:.1f}')} mm above the carina; faults: "
+        f"{_fmt(r.final_et_carina_mm, '{:.1f}')} mm above the carina"
+        + (
+            ""
+            if r.fob_closest_carina_mm is None
+            else f", the FOB at best {r.fob_closest_carina_mm:.0f} mm from it"
+        )
+        + "; faults: "
         f"{', '.join(r.faults[:3]) or 'none'}"
         for r in failures
     ]

@@ -94,13 +94,21 @@ def test_report_sets_each_figure_beside_the_papers(tmp_path: Path) -> None:
     results = [result("guided", 1), result("baseline", 1, stick_variance=0.3)]
     results.append(result("unguided", 1, wall_contacts=4))
     results.append(
-        result("guided", 2, airway="constrained", success=False, final_phase="navigation")
+        result(
+            "guided",
+            2,
+            airway="constrained",
+            success=False,
+            final_phase="navigation",
+            fob_closest_carina_mm=131.4,
+        )
     )
     path = write_report(tmp_path, summarise(results), results, PAPER)
     text = path.read_text()
     assert "| success rate | 50% | 100% |" in text
     assert "| wall contacts without guidance | +100% | +52% |" in text
     assert "constrained seed 2: ended in navigation" in text
+    assert "the FOB at best 131 mm from it" in text
     assert (tmp_path / "experiment.png").stat().st_size > 10_000
 
 

@@ -7,7 +7,7 @@ from typing import Any
 import pytest
 
 from bris.schemas import messages as m
-from bris.services.trials.metrics import TrialLog, score
+from bris.services.trials.metrics import TrialLog, TrialResult, score
 from tests.bus_samples import header
 
 P = m.Phase
@@ -119,3 +119,19 @@ def test_no_assessment_during_railroading_has_no_depth_error() -> None:
     log = full_log()
     log.assessments = [(45.0, assessment(None)), (25.0, assessment(30.0))]
     assert scored(log).depth_error_mm is None
+
+
+def test_the_fob_closest_approach_counts_navigation_in_the_airway_only() -> None:
+    log = full_log()
+    assert scored(log).fob_closest_carina_mm == pytest.approx(22.0)  # 40 − 2·9, navigating
+    # nearer in the oesophagus (the straight-line distance there): not the airway's
+    log.truth.insert(7, (15.0, truth(5.0, 150.0, in_oesophagus=True)))
+    assert scored(log).fob_closest_carina_mm == pytest.approx(22.0)
+    log.phases = [(0.0, P.IDLE), (1.0, P.APPROACH)]  # never navigated
+    assert scored(log).fob_closest_carina_mm is None
+
+
+def test_a_result_written_before_the_closest_approach_existed_still_loads() -> None:
+    data = scored(full_log()).to_json()
+    del data["fob_closest_carina_mm"]
+    assert TrialResult.from_json(data).fob_closest_carina_mm is None
