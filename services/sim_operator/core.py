@@ -22,7 +22,10 @@ waypoints. Human-like:
   lets the tip straighten and backs off a centimetre before trying again; and when the view
   shows the oesophagus (its own reading: a collapsed muscular tube, no tracheal rings) it
   pulls back out of it and a little further, then goes on carefully (slowly, steering by
-  the lumen) past where it had slipped in — each start of any of these counts as a
+  the lumen) past where it had slipped in; a lumen that stays at the view's edge while it
+  steers toward it (the tip bent as far as it goes) is crept on for a few centimetres with
+  the flexion held, so the scope follows the bend, before it backs off — each start of any
+  of these but the creep counts as a
   corrective withdrawal, unless it follows the last back-off within a few seconds (working
   the scope back and forth is one correction);
 - it asks for the next phase only when the phase's goal is met and the supervisor lists it
@@ -77,6 +80,13 @@ class OperatorProfile(BaseModel):
     view_edge_px: float = Field(default=112.0, gt=0.0, description="lumen lost beyond")
     off_centre_px: float = Field(
         default=64.0, gt=0.0, description="the lumen this far off-centre: advance slowly"
+    )
+    edge_near_px: float = Field(default=96.0, gt=0.0, description="the lumen about the edge")
+    edge_patience_s: float = Field(
+        default=3.0, gt=0.0, description="the lumen about the edge this long: creep on, bent"
+    )
+    edge_creep_m: float = Field(
+        default=0.03, ge=0.0, description="creeping on at the edge: at most this far"
     )
     throttle: float = Field(default=0.8, ge=0.0, le=1.0)
     target_distance_m: float = Field(default=0.02, gt=0.0, description="FOB tip above carina")
@@ -194,6 +204,8 @@ class SimulatedOperator:
     _hat: Hat = (0, 0)
     _last_steer: Hat = (0, 0)
     _lost: bool = False
+    _edge_since_s: float | None = None  # the lumen near the view's edge since
+    _edge_creep_from_m: float | None = None  # creeping on at the edge from this insertion
     _off_centre: bool = False
     _backed_s: float = -math.inf  # the last step that backed off in navigation
     _delay_s: float = 0.0
@@ -390,6 +402,26 @@ class SimulatedOperator:
             self._lost = False
             return -p.withdraw_stick, hat, False, started
         at_edge = aim is not None and max(abs(aim[0]), abs(aim[1])) >= p.view_edge_px
+        near_edge = aim is not None and max(abs(aim[0]), abs(aim[1])) >= p.edge_near_px
+        if not near_edge:
+            self._edge_since_s = self._edge_creep_from_m = None
+        elif self._edge_since_s is None:
+            self._edge_since_s = now_s
+        if (
+            near_edge
+            and self._edge_since_s is not None
+            and now_s - self._edge_since_s >= p.edge_patience_s
+        ):
+            # At (or about) the edge for a while although steered toward it: the tip is bent
+            # as far as it goes. Creep on with the flexion held (the scope follows the bend
+            # round), up to ``edge_creep_m``; then back off as from a lost view.
+            if self._edge_creep_from_m is None:
+                self._edge_creep_from_m = seen.fob_insertion_m
+            if seen.fob_insertion_m - self._edge_creep_from_m < p.edge_creep_m:
+                self._lost = False
+                self._push_from = None
+                self._last_steer = hat
+                return p.creep_stick, hat, False, False
         if aim is None or at_edge:
             # The view is lost (nothing to aim at, or the lumen gone off its edge): back off
             # slowly, steering the way the lumen is (or last was), until it shows again.

@@ -325,3 +325,32 @@ def test_backing_off_again_within_a_few_seconds_is_the_same_correction() -> None
     # correction; the fourth, 4 s after the third: another
     run.hold(replace(ahead, own_misalignment_px=gone), 0.5)
     assert run.op.corrective_withdrawals == 2
+
+
+def test_a_lumen_that_stays_at_the_edge_is_crept_on_with_the_tip_bent_then_backed_off() -> None:
+    run = Run(
+        reaction_time_s=0.0,
+        view_edge_px=112.0,
+        edge_near_px=96.0,
+        edge_patience_s=3.0,
+        edge_creep_m=0.03,
+        creep_stick=0.15,
+    )
+    edge = allowing(
+        Phase.NAVIGATION,
+        cue=Cue.NONE,
+        misalignment_px=None,
+        own_misalignment_px=(0.0, -118.0),
+        fob_insertion_m=0.08,
+    )
+    first = run.hold(edge, 2.9)  # steered toward it but still at the edge: a lost view
+    assert all(a.axes[1] < 0 and a.hat == (0, 1) for a in first)
+    crept = run.hold(edge, 1.0)[20:]  # then: the tip is bent as far as it goes, creep on
+    assert all(a.axes[1] == pytest.approx(0.15, abs=0.1) and a.hat == (0, 1) for a in crept)
+    assert all(a.axes[1] > 0 for a in crept)
+    further = replace(edge, fob_insertion_m=0.08 + 0.031)  # 3 cm on and still at the edge
+    assert all(a.axes[1] < 0 for a in run.hold(further, 0.5))  # back off as from a lost view
+    # in view again (well inside the edge): the ordinary rules, the patience from the start
+    inside = replace(edge, own_misalignment_px=(0.0, -40.0))
+    assert run.hold(inside, 0.1)[-1].axes[1] == pytest.approx(0.8, abs=0.1)
+    assert all(a.axes[1] < 0 for a in run.hold(edge, 1.0))
