@@ -40,7 +40,7 @@ import numpy as np
 from bris.services.dynamics.export import LATENT_DIM, ResidualMlp, random_residual_mlp
 from bris.services.mpc.core import ControllerConfig
 from bris.services.mpc.model import NumpyModel
-from bris.services.mpc.problem import Lumen, LumenStages, MpcConfig, Reference, lumen_stages
+from bris.services.mpc.problem import Lumen, MpcConfig, Reference
 from bris.services.mpc.reference import camera_rotation, tendon_sides
 from bris.services.mpc.rti import RtiSolver, TendonPrior, objective
 from bris.services.mpc.symbolic import IpoptSolver
@@ -90,21 +90,6 @@ def circle_reference(
     return Reference(p, v)
 
 
-def _stages(
-    rti: RtiSolver, lumen: Lumen | None, x: np.ndarray, cfg: MpcConfig
-) -> LumenStages | None:
-    """The lumen data for the next solve's stages: the plan's prediction, shifted."""
-    if lumen is None:
-        return None
-    traj = rti.trajectory
-    pred = (
-        np.tile(x[:3], (cfg.horizon, 1))
-        if traj is None
-        else np.vstack([traj[0][2:, :3], traj[0][-1:, :3]])
-    )
-    return lumen_stages(lumen, pred, cfg.limits.lumen_margin_m)
-
-
 def run(
     *,
     steps: int,
@@ -149,7 +134,7 @@ def run(
             rti.reset()
         phase_s = (k // EPISODE_STEPS) * CIRCLE_PERIOD_S / 5.0  # each episode 72° further
         ref = circle_reference(centre, e1, e2, phase_s + (k % EPISODE_STEPS) * cfg.dt_s, cfg)
-        stages = _stages(rti, lumen, x, cfg)
+        stages = rti.lumen_ahead(lumen, x)
         t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
         split = rti.prepared_for(u_prev)  # as the service: the feedback on a preparation
         res = rti.feedback(x, ref) if split else rti.solve(x, u_prev, ref, stages, prior)
@@ -184,7 +169,7 @@ def run(
             x = x + rti.correction @ (res.u[0] - np.clip(u_prev, cfg.u_lower(), cfg.u_upper()))
         u_prev = res.u[0]
         # the next period's preparation: part of this period's work, not of its latency
-        stages_next = _stages(rti, lumen, x, cfg)  # untimed, as the solve's own above
+        stages_next = rti.lumen_ahead(lumen, x)  # untimed, as the solve's own above
         t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
         rti.prepare(u_prev, stages_next, prior)
         c1, t1 = time.thread_time_ns(), time.perf_counter_ns()

@@ -37,7 +37,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from bris.schemas.messages import MpcStatus
 from bris.services.dynamics.export import HISTORY_FRAMES, Encoder, ResidualMlp
 from bris.services.mpc.model import NumpyModel
-from bris.services.mpc.problem import Lumen, LumenStages, MpcConfig, Reference, lumen_stages
+from bris.services.mpc.problem import Lumen, LumenStages, MpcConfig, Reference
 from bris.services.mpc.reference import (
     CAMERA_FRAME,
     RIG_FRAME,
@@ -280,15 +280,7 @@ class MpcCore:
 
     def lumen_for(self, x0: np.ndarray) -> LumenStages | None:
         """The lumen data per stage, from the last prediction (or the tip, the first time)."""
-        if self.lumen is None or self._solver is None:
-            return None
-        traj = self._solver.trajectory
-        n = self.config.mpc.horizon
-        if traj is None:
-            pred = np.tile(x0[:3], (n, 1))
-        else:  # the last prediction, shifted to this period's stages 1..N
-            pred = np.vstack([traj[0][2:, :3], traj[0][-1:, :3]])
-        return lumen_stages(self.lumen, pred, self.config.mpc.limits.lumen_margin_m)
+        return None if self._solver is None else self._solver.lumen_ahead(self.lumen, x0)
 
     def _insertion_cap(self) -> float | None:
         """The fastest the operator's stick lets the FOB advance, m/s: a camera-frame

@@ -11,9 +11,9 @@ DAQP (dual active set, dense, in C); then take the full step. Decision variables
 The iteration splits as RTI does (Diehl's *preparation* and *feedback* phases), so the
 command does not wait for the linearisation: :meth:`RtiSolver.prepare`, run once the
 period's command is out, shifts the plan, linearises at the *predicted* state and condenses;
-:meth:`RtiSolver.feedback`, when the next measurement arrives, only moves the condensed
-prediction to the measured state (it is affine in the state and in the disturbance
-estimate's change: sensitivities kept from the condensing) and solves the QP.
+:meth:`RtiSolver.feedback`, when the next measurement arrives, only runs the linearised
+prediction from the measured state (:meth:`CondensedQp.at`, N small products) and solves the
+QP.
 :meth:`RtiSolver.solve` is both at once, at the measured state (a cold start, or whenever no
 preparation fits).
 
@@ -31,7 +31,7 @@ import numpy as np
 
 from bris.services.dynamics.export import INPUT_DIM, STATE_DIM
 from bris.services.mpc.model import Linearisation, NumpyModel
-from bris.services.mpc.problem import LumenStages, MpcConfig, Reference
+from bris.services.mpc.problem import Lumen, LumenStages, MpcConfig, Reference, lumen_stages
 
 INF = 1e30
 #: DAQP ships no type information; its one entry point is ``solve``.
@@ -165,7 +165,7 @@ class Prepared:
     x_bar: np.ndarray  # (N + 1, 6)
     u_bar: np.ndarray  # (N, 5)
     u_prev: np.ndarray  # (5,) the input in force, clipped: the feedback must be given it
-    d: np.ndarray  # (6,) the disturbance estimate inside ``qp.c_bar``
+    d: np.ndarray  # (6,) the disturbance estimate inside ``qp.f``
     qp: CondensedQp
     lumen: LumenStages | None
 
@@ -227,6 +227,18 @@ class RtiSolver:
         if self._x is None or self._u is None:
             return None
         return self._x.copy(), self._u.copy()
+
+    def lumen_ahead(self, lumen: Lumen | None, x0: np.ndarray) -> LumenStages | None:
+        """The lumen data for the next solve's stages 1..N: along the plan's prediction,
+        shifted one stage (the tip ``x0`` held, before the first plan)."""
+        if lumen is None:
+            return None
+        n = self.config.horizon
+        if self._x is None:
+            pred = np.tile(x0[:3], (n, 1))
+        else:
+            pred = np.vstack([self._x[2:, :3], self._x[-1:, :3]])
+        return lumen_stages(lumen, pred, self.config.limits.lumen_margin_m)
 
     def warm_start(self, x0: np.ndarray, u_prev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The shifted trajectories (or ``u_prev`` held and rolled out, the first time)."""
@@ -416,8 +428,8 @@ class QpBuilder:
         u_bar: np.ndarray,
         u_prev: np.ndarray,
     ) -> CondensedQp:
-        """Everything of the QP that does not depend on the measured state: the condensed
-        prediction at ``x0 = x_bar[0]``, its sensitivities, the Hessian, the bounds."""
+        """Everything of the QP that does not depend on the measured state: the input matrix
+        of the condensed prediction, the Hessian, the fixed gradient and cost, the bounds."""
         cfg = self.cfg
         n, nuu = self.n, self.nuu
         nu, nx = INPUT_DIM, STATE_DIM
@@ -451,22 +463,6 @@ class QpBuilder:
             upper=hi,
             rate_bar=rate_bar,
         )
-
-    def build(
-        self,
-        lin: Linearisation,
-        x0: np.ndarray,
-        *,
-        x_bar: np.ndarray,
-        u_bar: np.ndarray,
-        u_prev: np.ndarray,
-        ref: Reference,
-        lumen: LumenStages | None,
-    ) -> DenseQp:
-        """The QP linearised along ``x_bar`` at the measured ``x0`` (both phases at once)."""
-        condensed = self.condense(lin, x_bar=x_bar, u_bar=u_bar, u_prev=u_prev)
-        c = condensed.at(x0, np.zeros(STATE_DIM))
-        return self.build_at(condensed, c, ref=ref, lumen=lumen)
 
     def build_at(
         self,
