@@ -15,10 +15,12 @@ What goes out, and when (the fallback policy, also in docs/control.md):
   kept): the command is the last one sent, decaying toward the rest input — every tendon to
   the pretension at ``fallback_tendon_rate_nm_s``, the insertion velocity to 0 at
   ``fallback_insertion_decel_m_s2`` — never a jump;
-- **released** — no fresh reference (teleop in baseline mode, or gone): the same decay
-  until the rest input is reached, then one insertion STOP and silence, so the MPC never
-  competes with teleop's own tendon requests; re-engaging then starts from the measured
-  tendon torques (``seed_command``), the solver cold. Diagnostics go out every period.
+- **released** — no fresh reference (teleop in baseline mode or driving the insertion
+  itself, as in the FOB's withdrawal, or gone): the same decay; as soon as the insertion
+  velocity is 0, one insertion STOP and no insertion request after it (the tendons decay
+  on), and at the rest input silence, so the MPC never competes with teleop's own requests;
+  re-engaging then starts from the measured tendon torques (``seed_command``), the solver
+  cold. Diagnostics go out every period.
 
 The supervisor approves or refuses every command; these are requests only.
 """
@@ -133,6 +135,8 @@ class MpcCore:
     _reference_ns: int | None = None
     _u_last: np.ndarray | None = None
     _released: bool = True
+    #: released, the insertion at 0 and its STOP sent: no insertion request until re-engaged
+    _insertion_let_go: bool = True
     _solver: RtiSolver | None = None
     _numpy_model: NumpyModel | None = None
     _rotation: np.ndarray | None = None  # camera_rotation of the newest frame, once computed
@@ -317,7 +321,7 @@ class MpcCore:
         assert status is not None
         diag = (status, cost, iterations, solve_time_s)
         if command is not None:
-            self._released = False
+            self._released = self._insertion_let_go = False
             self._u_last = command
             return self._out(command, False, diag)
         if not proposal.active and self._released:
@@ -325,8 +329,12 @@ class MpcCore:
         command = self._decay()
         self._u_last = command
         if proposal.active:
-            self._released = False
+            self._released = self._insertion_let_go = False
             return self._out(command, False, diag)
+        # released: the insertion's lease ends (one STOP) as soon as it has decayed to 0
+        let_go_before = self._insertion_let_go
+        stop = command[4] == 0.0 and not let_go_before
+        self._insertion_let_go = let_go_before or stop
         if np.array_equal(command, self.config.mpc.u_rest()):  # released and at rest
             self._released = True
             # forget our command and plan: re-engaging starts from the measured torques
@@ -334,8 +342,7 @@ class MpcCore:
             self._u_last = None
             if self._solver is not None:
                 self._solver.reset()
-            return self._out(command, True, diag)
-        return self._out(command, False, diag)
+        return self._out(command, stop, diag, insertion=not self._insertion_let_go)
 
     def _decay(self) -> np.ndarray:
         """The last command one period closer to the rest input (from rest if none yet)."""
@@ -354,17 +361,20 @@ class MpcCore:
         command: np.ndarray | None,
         stop: bool,
         diag: tuple[MpcStatus, float, int, float],
+        *,
+        insertion: bool = True,
     ) -> Output:
+        """``insertion`` False: the tendons only (the insertion's lease was let go)."""
         status, cost, iterations, solve_time_s = diag
         tendons = None
-        insertion = None
+        insertion_m_s = None
         if command is not None:
             t = [max(0.0, float(c)) for c in command[:4]]
             tendons = (t[0], t[1], t[2], t[3])
-            insertion = None if stop else float(command[4])
+            insertion_m_s = float(command[4]) if insertion and not stop else None
         return Output(
             tendon_torque_nm=tendons,
-            insertion_m_s=insertion,
+            insertion_m_s=insertion_m_s,
             insertion_stop=stop,
             status=status,
             cost=cost if math.isfinite(cost) else 0.0,

@@ -39,7 +39,9 @@ No bus, no clock, no threads. The steps, each a function or a small class tested
    confirmed fix, or the odometry has withdrawn the tip past the threshold since. In the
    closed loop a wall against an off-axis tip looks like a near carina in one frame: only a
    fit the odometry confirms (the carina comes nearer as the axis advances) is dead-reckoned
-   on, and a near carina without one is Zone II, never III (docs/perception.md).
+   on, and a near carina without one is Zone II, never III (docs/perception.md). A Zone II
+   or III stands at a confidence the supervisor acts on only with the carina seen and
+   corroborated (the fit confirmed, or seen in ``corroborate_frames`` frames running).
 7. :func:`cue_for` - the cue table (Zone I Advance, II Maintain Position, III Withdraw,
    unknown none); confidence below ``min_advance_confidence`` never yields Advance.
 """
@@ -248,6 +250,15 @@ class PerceptionParams(_Params):
     #: confident Zone II, was refused for the rest of the trial (without a confirmed fit,
     #: which the tracker would dead-reckon on anyway).
     hold_fix_within_m: float = Field(default=0.001, ge=0.0, le=0.01)
+    #: A carina is *corroborated* once the odometry confirms its fit or it has been seen in
+    #: this many consecutive frames. Until then its Zone II or III stands at most at
+    #: ``uncorroborated_confidence`` and it gives no fix to hold: in a constrained trial one
+    #: frame at the laryngeal inlet (137 mm from the carina) read a "carina" at 24.6 mm, the
+    #: supervisor took the confident Zone II as the target, and the held fix carried it
+    #: through FOB hold into railroading (docs/perception.md, *One frame is not a carina*).
+    corroborate_frames: int = Field(default=3, ge=1, le=100)
+    #: Below the supervisor's ``min_confidence``: the cue stands, nothing is approved on it.
+    uncorroborated_confidence: float = Field(default=0.4, ge=0.0, le=1.0)
     cue_table: dict[Zone, Cue] = Field(
         default_factory=lambda: {
             Zone.I: Cue.ADVANCE,
@@ -757,6 +768,8 @@ class PerceptionCore:
         self._last_s: float | None = None
         #: Where Zone III was entered: (insertion, distance), and whether on a confirmed fix.
         self._zone3_entry: tuple[float | None, float, bool] | None = None
+        #: Consecutive frames with the carina detected (see ``corroborate_frames``).
+        self._seen_run = 0
         #: The surest carina distance since the axis last moved: (insertion, distance,
         #: confidence); see ``hold_fix_within_m``.
         self._fix: tuple[float, float, float] | None = None
@@ -792,25 +805,36 @@ class PerceptionCore:
         )
 
     def _held(
-        self, insertion_m: float | None, distance: float | None, confidence: float, seen: bool
-    ) -> tuple[float | None, float, bool]:
-        """This frame's (distance, confidence, seen), or the surest confident fix taken
-        since the axis last moved (by more than ``hold_fix_within_m``), dead-reckoned."""
+        self,
+        insertion_m: float | None,
+        distance: float | None,
+        confidence: float,
+        seen: bool,
+        corroborated: bool,
+    ) -> tuple[float | None, float, bool, bool]:
+        """This frame's (distance, confidence, seen), or the surest confident, corroborated
+        fix taken since the axis last moved (by more than ``hold_fix_within_m``),
+        dead-reckoned; and whether it is that fix."""
         p = self.params
         if insertion_m is None:
             self._fix = None
-            return distance, confidence, seen
+            return distance, confidence, seen, False
         fix = self._fix
         if fix is not None and abs(insertion_m - fix[0]) > p.hold_fix_within_m:
             fix = self._fix = None  # the axis moved: frames speak for themselves again
-        sure = seen and distance is not None and confidence >= p.min_advance_confidence
+        sure = (
+            seen
+            and corroborated
+            and distance is not None
+            and confidence >= p.min_advance_confidence
+        )
         if sure and distance is not None and (fix is None or confidence >= fix[2]):
             self._fix = (insertion_m, distance, confidence)
-            return distance, confidence, seen
+            return distance, confidence, seen, False
         if fix is not None:
             s0, d0, c0 = fix
-            return d0 - (insertion_m - s0), c0, True
-        return distance, confidence, seen
+            return d0 - (insertion_m - s0), c0, True, True
+        return distance, confidence, seen, False
 
     def bad_frame(self, problem: str) -> Assessment:
         return Assessment(None, Zone.UNKNOWN, Cue.NONE, None, None, 0.0, False, problem)
@@ -911,11 +935,22 @@ class PerceptionCore:
             else:
                 distance, confidence = None, 0.0
             seen = False
-        distance, confidence, seen = self._held(insertion_m, distance, confidence, seen)
+        self._seen_run = self._seen_run + 1 if carina.detected else 0
+        corroborated = locked or self._seen_run >= p.corroborate_frames
+        distance, confidence, seen, held = self._held(
+            insertion_m, distance, confidence, seen, corroborated
+        )
         before = self.zones.zone
         zone = self.zones.update(
             distance, carina_seen=seen, release_iii=self._release_zone3(seen, insertion_m)
         )
+        if zone in (Zone.II, Zone.III):
+            # a Zone II or III the supervisor acts on needs a carina, corroborated: not the
+            # far end's "beyond the window" kept inside it by the hysteresis, not one frame
+            if not seen:
+                confidence = min(confidence, p.far_end_confidence)
+            elif not (corroborated or held):
+                confidence = min(confidence, p.uncorroborated_confidence)
         if zone is Zone.III and before is not Zone.III and distance is not None:
             self._zone3_entry = (insertion_m, distance, locked)
         elif zone is not Zone.III and zone is not Zone.UNKNOWN:

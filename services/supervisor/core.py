@@ -198,6 +198,12 @@ class ArmLimits(_Section):
 
 class AxisLimits(_Section):
     fob_speed_m_s: float = Field(default=0.01, gt=0.0, le=0.1)
+    fob_withdrawal_speed_m_s: float = Field(
+        default=0.02,
+        gt=0.0,
+        le=0.1,
+        description="FOB out in FOB withdrawal: the placed tube guides it, nothing to steer",
+    )
     et_speed_m_s: float = Field(
         default=0.02, gt=0.0, le=0.1, description="railroading over the FOB as its guide"
     )
@@ -226,7 +232,8 @@ class AxisLimits(_Section):
 
     @model_validator(mode="after")
     def _ordered(self) -> AxisLimits:
-        if max(self.fob_speed_m_s, self.et_speed_m_s) >= self.refuse_above_m_s:
+        speeds = (self.fob_speed_m_s, self.fob_withdrawal_speed_m_s, self.et_speed_m_s)
+        if max(speeds) >= self.refuse_above_m_s:
             raise ValueError("axis speed limits must lie below refuse_above_m_s")
         for lo, hi in (self.fob_range_m, self.et_range_m):
             if not 0.0 <= lo < hi:
@@ -889,13 +896,21 @@ class SupervisorCore:
         )
         if not allowed:
             return refuse(f"{name} not permitted in {self.phase.value}")
-        limit = ax.fob_speed_m_s if fob else ax.et_speed_m_s
+        if not fob:
+            limit = ax.et_speed_m_s
+        elif self.phase is P.FOB_WITHDRAWAL:  # only withdrawing is permitted there
+            limit = ax.fob_withdrawal_speed_m_s
+        else:
+            limit = ax.fob_speed_m_s
         reasons: list[str] = []
         slower = ""  # why the limit is lower than usual, said when it clamps
         if fob:
             if not self.fresh(Stream.BACKBONE, now):
                 return refuse("backbone stale: insertion held (stop only)")
-            if s.steering == "mpc" and not self.mpc_available(now):
+            # out through the placed tube the operator drives the axis itself (the MPC lets
+            # go: teleop sends it no reference), so its absence slows nothing there
+            withdrawal = self.phase is P.FOB_WITHDRAWAL
+            if s.steering == "mpc" and not withdrawal and not self.mpc_available(now):
                 if h.source == s.mpc_service:
                     return refuse("mpc unavailable: its requests are not trusted")
                 limit *= ax.fallback_speed_scale

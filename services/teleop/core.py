@@ -17,10 +17,13 @@ hat (x right, y up)       ``mpc``: TipReference(mode=velocity) in the FOB camera
                           antagonist drops to the pretension at once; centred = hold
 forward axis (phase)      what the stick's ``advance_axis`` drives depends on the procedure
                           phase (:data:`STICK_TARGET`): ``arm`` — the arm, as above;
-                          ``fob`` (navigation, target reached, FOB withdrawal) — FOB
-                          insertion at d(a) · g · ``fob_speed_m_s``: in ``mpc`` mode the
+                          ``fob`` (navigation, target reached) — FOB insertion at
+                          d(a) · g · ``fob_speed_m_s``: in ``mpc`` mode the
                           forward (z) component of the tip reference, in ``baseline`` a
-                          LinearAxisCommand(FOB_INSERTION, velocity) request; ``et``
+                          LinearAxisCommand(FOB_INSERTION, velocity) request; ``fob_out``
+                          (FOB withdrawal: out through the placed tube, nothing to steer)
+                          — that request in either mode, at ``fob_withdrawal_speed_m_s``,
+                          and no tip reference (the MPC lets go) or tendons; ``et``
                           (railroading) — ET advance at d(a) · g · ``et_speed_m_s``;
                           ``none`` (FOB held) — nothing. Off ``arm``, the arm gets zeros
 retract button (held)     LinearAxisCommand(ET_ADVANCE, velocity, −retract_speed) each step;
@@ -50,7 +53,7 @@ from bris.schemas.messages import TENDON_COUNT, Phase
 Vec3 = tuple[float, float, float]
 Tendons = tuple[float, float, float, float]
 SteeringMode = Literal["mpc", "baseline"]
-StickTarget = Literal["arm", "fob", "et", "none"]
+StickTarget = Literal["arm", "fob", "fob_out", "et", "none"]
 ZERO3: Vec3 = (0.0, 0.0, 0.0)
 
 #: hat direction → tendon pulled (0..3 = up, right, down, left) and its antagonist
@@ -67,7 +70,7 @@ STICK_TARGET: dict[Phase, StickTarget] = {
     Phase.TARGET_REACHED: "fob",
     Phase.FOB_HOLD: "none",
     Phase.RAILROADING: "et",
-    Phase.FOB_WITHDRAWAL: "fob",
+    Phase.FOB_WITHDRAWAL: "fob_out",
     Phase.ARM_RETRACTION: "arm",
     Phase.COMPLETE: "arm",
     Phase.ABORTED: "arm",
@@ -98,6 +101,12 @@ class Mapping(BaseModel):
     )
     advance_sign: Literal[-1, 1] = Field(default=1, description="stick sign that advances")
     fob_speed_m_s: float = Field(default=0.01, gt=0.0, le=0.05, description="FOB at full gain")
+    fob_withdrawal_speed_m_s: float = Field(
+        default=0.02,
+        gt=0.0,
+        le=0.05,
+        description="FOB at full gain in FOB withdrawal (out through the placed tube: no steering)",
+    )
     et_speed_m_s: float = Field(default=0.02, gt=0.0, le=0.05, description="ET at full gain")
     retract_button: int | None = Field(default=0, ge=0, lt=32)
     retract_speed_m_s: float = Field(default=0.005, gt=0.0, le=0.05)
@@ -313,15 +322,19 @@ class TeleopCore:
         arm = None if self._waypoint_hold else self.velocity
 
         # hat → steering; the advance axis → the FOB (as the tip's forward motion in mpc)
-        fob_m_s = advance_speed(mp, state.axes, state.throttle, mp.fob_speed_m_s)
-        fob_m_s = fob_m_s if stick == "fob" else 0.0
+        out = stick == "fob_out"
+        fob_top = mp.fob_withdrawal_speed_m_s if out else mp.fob_speed_m_s
+        fob_m_s = advance_speed(mp, state.axes, state.throttle, fob_top)
+        fob_m_s = fob_m_s if stick in ("fob", "fob_out") else 0.0
         tip: Vec3 | None = None
         tendons: Tendons | None = None
-        if self.mode == "mpc":
+        if out:
+            pass  # the axis directly, nothing steered
+        elif self.mode == "mpc":
             tip = tip_velocity(mp, state.hat, fob_m_s)
         else:
             tendons = self._steer_tendons(state.hat, dt)
-        fob = self._lease("fob", fob_m_s if self.mode == "baseline" else 0.0)
+        fob = self._lease("fob", fob_m_s if out or self.mode == "baseline" else 0.0)
 
         # the ET tube: advanced by the stick while railroading, retracted while held
         held = mp.retract_button is not None and _button(state.buttons, mp.retract_button)

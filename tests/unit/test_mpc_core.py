@@ -139,12 +139,18 @@ def test_without_a_reference_it_decays_then_stops_once_then_stays_silent() -> No
         outs.append(_period(core, k))
     stops = [o for o in outs if o.insertion_stop]
     assert len(stops) == 1
-    first_stop = outs.index(stops[0])
-    assert all(o.tendon_torque_nm is not None for o in outs[: first_stop + 1])
-    assert all(
-        o.tendon_torque_nm is None and o.insertion_m_s is None for o in outs[first_stop + 1 :]
-    )
-    np.testing.assert_allclose(stops[0].tendon_torque_nm, [cfg.mpc.limits.pretension_nm] * 4)
+    stop = outs.index(stops[0])
+    # the insertion decays to 0, its STOP goes out, and no insertion request after it:
+    # teleop may drive the axis itself (the FOB's withdrawal) while the tendons decay on
+    assert all(o.insertion_m_s is not None for o in outs[:stop])
+    assert all(o.insertion_m_s is None for o in outs[stop:])
+    step = cfg.fallback_insertion_decel_m_s2 * cfg.mpc.dt_s
+    assert abs(outs[stop - 1].insertion_m_s or 0.0) <= step + 1e-12  # decayed, not cut
+    sending = [o for o in outs if o.tendon_torque_nm is not None]
+    last = outs.index(sending[-1])
+    assert last >= stop and all(o.tendon_torque_nm is not None for o in outs[: last + 1])
+    assert all(o.tendon_torque_nm is None for o in outs[last + 1 :])  # at rest: silence
+    np.testing.assert_allclose(sending[-1].tendon_torque_nm, [cfg.mpc.limits.pretension_nm] * 4)
 
 
 def test_a_reference_in_an_unknown_frame_is_refused() -> None:

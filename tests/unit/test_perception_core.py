@@ -535,6 +535,43 @@ def test_far_end_zone_ii_keeps_the_hysteresis_and_unnamed_backends_get_ratio_one
     assert seen == [Zone.I, Zone.II, Zone.II]
 
 
+def test_a_zone_ii_kept_by_the_hysteresis_is_not_the_far_ends_confident_zone_i() -> None:
+    """The far end just beyond the window says Zone I at ``far_lumen_confidence`` (enough to
+    advance); the hysteresis keeps the label Zone II - and that Zone II must not carry the
+    Zone I claim's confidence to the supervisor (a trial's target was taken on one)."""
+    params = PerceptionParams(far_end_ratio={"test": 1.10})
+    core = PerceptionCore(params, metric=True, backend="test")
+    core.assess(far_end_map(0.054), (SIZE, SIZE), 0.22)  # Zone II, the far end inside
+    kept = core.assess(far_end_map(0.056), (SIZE, SIZE), 0.22)
+    assert kept.zone is Zone.II and kept.cue is Cue.MAINTAIN
+    assert params.far_lumen_confidence >= params.min_advance_confidence
+    assert kept.confidence == pytest.approx(params.far_end_confidence)
+    assert kept.confidence < params.min_advance_confidence
+
+
+def test_one_frame_is_not_a_carina_to_act_on_nor_to_hold() -> None:
+    """A "carina" in one frame (a fork at the laryngeal inlet read as one) gives its Zone II
+    below the supervisor's confidence and no fix: the next frame without it is not held at
+    it. Seen ``corroborate_frames`` frames running, the same carina is acted on."""
+    params = PerceptionParams()
+    plain = DepthMap(airway_depth(0.5, 0.009), metric=False)  # a tube, far end deep
+    carina = DepthMap(airway_depth(0.025, 0.009), metric=False)
+    core = PerceptionCore(params)
+    first = core.assess(carina, (SIZE, SIZE), 0.20)
+    assert first.carina_detected and first.zone is Zone.II
+    assert first.carina_distance_m is not None
+    assert first.confidence <= params.uncorroborated_confidence < params.min_advance_confidence
+    after = core.assess(plain, (SIZE, SIZE), 0.20)  # the axis still: a fix would be held
+    assert after.carina_distance_m is None and after.zone is Zone.I  # the far end's, not held
+    core = PerceptionCore(params)
+    runs = [core.assess(carina, (SIZE, SIZE), 0.20) for _ in range(params.corroborate_frames)]
+    assert all(r.confidence < params.min_advance_confidence for r in runs[:-1])
+    assert runs[-1].zone is Zone.II and runs[-1].confidence >= params.min_advance_confidence
+    held = core.assess(plain, (SIZE, SIZE), 0.20)  # now the corroborated fix is held
+    assert held.carina_distance_m == pytest.approx(runs[-1].carina_distance_m)
+    assert held.confidence >= params.min_advance_confidence
+
+
 # --- the per-backend calibration of the carina reading ---------------------------------------
 
 

@@ -499,6 +499,9 @@ FOB_CASES = [
     (P.FOB_HOLD, -0.005, {}, V.REFUSED, "not permitted"),
     (P.RAILROADING, 0.005, {}, V.REFUSED, "not permitted"),
     (P.FOB_WITHDRAWAL, -0.005, {}, V.APPROVED, ""),
+    (P.FOB_WITHDRAWAL, -0.018, {}, V.APPROVED, ""),  # out through the tube: the screw's top
+    (P.FOB_WITHDRAWAL, -0.03, {}, V.CLAMPED, "clamped to 0.0200"),
+    (P.NAVIGATION, -0.018, {}, V.CLAMPED, "clamped to 0.0100"),  # backing off: navigation's
     (P.ABORTED, -0.005, {}, V.APPROVED, ""),
     (P.ABORTED, 0.005, {}, V.REFUSED, "not permitted"),
 ]
@@ -643,6 +646,10 @@ def test_without_the_mpc_baseline_requests_at_reduced_limits(how: str) -> None:
     _, faults = rig.core.step(rig.now)
     assert any(f.code == "mpc_unavailable" and f.active for f in faults)
     assert rig.core.level() is m.SafetyLevel.ARMED
+    # out through the placed tube the MPC has let go (teleop drives the axis): full speed
+    rig.core.phase = P.FOB_WITHDRAWAL
+    out = rig.linear(FOB, -0.018, source="teleop")
+    assert out.verdict is V.APPROVED, out.reason
 
 
 def test_baseline_steering_takes_teleop_and_refuses_the_mpc() -> None:

@@ -297,7 +297,8 @@ PHASE_TABLE = [
     (Phase.FOB_HOLD, "mpc", 0.0, 0.0, None, None),
     (Phase.FOB_HOLD, "baseline", 0.0, None, None, None),
     (Phase.RAILROADING, "mpc", 0.0, 0.0, None, ET_M_S),
-    (Phase.FOB_WITHDRAWAL, "baseline", 0.0, None, 0.01, None),
+    (Phase.FOB_WITHDRAWAL, "baseline", 0.0, None, 0.02, None),  # out through the tube
+    (Phase.FOB_WITHDRAWAL, "mpc", 0.0, None, 0.02, None),  # the axis itself: the MPC lets go
     (Phase.ARM_RETRACTION, "mpc", 0.05, 0.0, None, None),
 ]
 
