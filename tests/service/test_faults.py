@@ -37,6 +37,7 @@ from bris.services.sim.wire.dynamixel_bus import xm430_bus
 from bris.services.sim.wire.pty_device import PtyDevice
 from bris.services.sim.wire.stepper_board import BoardConfig, StepperBoard
 from bris.services.supervisor import standin
+from bris.services.supervisor.core import TendonLimits
 from bris.services.tendon_driver.core import CURRENT_UNIT_A, DATASHEET_TORQUE_CONSTANT_NM_PER_A
 from bris.shared import codec
 from bris.shared.bench.drivers import RegisterWatch
@@ -575,7 +576,7 @@ def test_kill_the_mpc(stack: Stack) -> None:
     record_latency("mpc_killed_to_fallback_approval", t_fallback - t0)
     record_latency("mpc_killed_to_fault", t_fault - t0)
     for _, a in stack.seen.items[Topics.TENDON_APPROVED.path]:
-        assert float(a.torque_nm.max()) <= 0.15 + 1e-9
+        assert float(a.torque_nm.max()) <= TendonLimits().max_torque_nm + 1e-9
     baseline.pause()
     stack.start_standin("mpc")
     stack.wait_recorded(Topics.FAULT, lambda f: f.code == "mpc_unavailable", "mpc fault")

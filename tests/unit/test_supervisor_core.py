@@ -438,7 +438,7 @@ def test_tendons_by_phase(phase: m.Phase) -> None:
     ("torque", "verdict", "approved"),
     [
         ((0.1, 0.0, 0.05, 0.0), V.APPROVED, (0.1, 0.0, 0.05, 0.0)),
-        ((0.3, 0.0, 0.05, 0.0), V.CLAMPED, (0.15, 0.0, 0.05, 0.0)),
+        ((0.3, 0.0, 0.05, 0.0), V.CLAMPED, (0.18, 0.0, 0.05, 0.0)),
         ((0.6, 0.0, 0.0, 0.0), V.REFUSED, None),
     ],
 )

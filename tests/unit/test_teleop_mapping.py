@@ -256,7 +256,8 @@ def test_mode_button_toggles_mpc_and_baseline_seeded_from_tendon_state() -> None
     seed = (0.02, 0.0, 0.5, 0.01)  # measured torques; 0.5 is above the cap
     out = drive.step(joy(hat=(0, 0), pressed=(5,)), seed)
     assert out.mode == "baseline" and out.tip_velocity_m_s is None
-    assert out.tendon_torque_nm == pytest.approx((0.02, 0.0, 0.15, 0.01))
+    cap = drive.core.mapping.tendon_max_nm
+    assert out.tendon_torque_nm == pytest.approx((0.02, 0.0, cap, 0.01))
     # held: no second toggle
     assert drive.step(joy(pressed=(5,)), seed).mode == "baseline"
     drive.step(joy())
