@@ -291,6 +291,10 @@ class SupervisorSettings(_Section):
     target_carina_distance_m: float = Field(default=0.02, gt=0.0, le=0.1)
     target_tolerance_m: float = Field(default=0.005, gt=0.0, le=0.05)
     auto_target_reached: bool = Field(default=True, description="navigation → target_reached")
+    #: The assessments at the target (Zone II within the tolerance, confident) this long
+    #: without a break before target reached, asked for or automatic: one frame is not a
+    #: placement (a single false "carina" at the laryngeal inlet once took a trial there).
+    target_dwell_s: float = Field(default=0.5, ge=0.0, le=10.0)
     min_confidence: float = Field(default=0.5, ge=0.0, le=1.0, description="assessment usable")
     fault_repeat_s: float = Field(default=1.0, gt=0.0, le=60.0, description="active re-sent")
     event_fault_s: float = Field(default=1.0, gt=0.0, le=60.0, description="pulse faults last")
@@ -456,6 +460,8 @@ class SupervisorCore:
         self._faults = _FaultBook(_ns(settings.fault_repeat_s))
         self._changes: list[PhaseChange] = []
         self.decisions: dict[m.Verdict, int] = dict.fromkeys(m.Verdict, 0)
+        #: since when every fresh assessment has been at the target (None: the last was not)
+        self._at_target_since_ns: int | None = None
 
     # ------------------------------------------------------------------ state queries
     def level(self) -> m.SafetyLevel:
@@ -632,6 +638,11 @@ class SupervisorCore:
             return
         if self.on_stream(Stream.ASSESSMENT, msg.header, now):
             self.assessment = msg
+            at = msg.confidence >= self.settings.min_confidence and self._at_target(msg)
+            if not at:
+                self._at_target_since_ns = None
+            elif self._at_target_since_ns is None:
+                self._at_target_since_ns = now.mono_ns
 
     def on_mpc_diagnostics(self, msg: m.MpcDiagnostics, now: Now) -> None:
         if self.on_stream(Stream.MPC_DIAGNOSTICS, msg.header, now):
@@ -660,13 +671,20 @@ class SupervisorCore:
         backbone = self.fresh(Stream.BACKBONE, now)
         if target is P.NAVIGATION and self.phase is P.FINE_ALIGNMENT and not backbone:
             return "navigation needs a fresh backbone"
-        if target is P.TARGET_REACHED and not self._at_target(g):
-            return "target_reached needs a fresh Zone II assessment within tolerance"
+        if target is P.TARGET_REACHED and not (self._at_target(g) and self._target_held(now)):
+            return (
+                "target_reached needs fresh Zone II assessments within tolerance for "
+                f"{self.settings.target_dwell_s:g} s"
+            )
         if target in (P.FOB_HOLD, P.RAILROADING) and (g is None or g.zone is not m.Zone.II):
             return f"{target.value} needs a fresh confident Zone II assessment"
         if target is P.RAILROADING and not self.fob_held(now):
             return "railroading needs the FOB held (insertion axis fresh and still)"
         return None
+
+    def _target_held(self, now: Now) -> bool:
+        since = self._at_target_since_ns
+        return since is not None and now.mono_ns - since >= _ns(self.settings.target_dwell_s)
 
     def _at_target(self, g: m.AirwayAssessment | None) -> bool:
         s = self.settings
@@ -711,6 +729,7 @@ class SupervisorCore:
                 self.phase is P.NAVIGATION
                 and self.settings.auto_target_reached
                 and self._at_target(g)
+                and self._target_held(now)
             ):
                 d = g.carina_distance_m or 0.0
                 self._enter(P.TARGET_REACHED, f"zone II, {d * 1e3:.1f} mm to the carina", now)

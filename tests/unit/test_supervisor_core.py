@@ -219,7 +219,17 @@ def test_the_whole_procedure_in_order() -> None:
         assert rig.phase_request(target), target
     changes, _ = rig.core.step(rig.now)  # the requested ones are reported too
     assert [c.phase for c in changes] == steps
-    # navigation → target_reached on its own: fresh Zone II within 2 cm ± 5 mm
+    # navigation → target_reached on its own: fresh Zone II within 2 cm ± 5 mm, for the
+    # dwell (one frame at the target is not a placement)
+    dwell_ms = rig.core.settings.target_dwell_s * 1000
+    rig.advance(20)
+    rig.feed(distance_m=0.021, cue=m.Cue.MAINTAIN)
+    assert rig.core.step(rig.now)[0] == []
+    assert not rig.phase_request(P.TARGET_REACHED)  # asked for: not yet either
+    for _ in range(round(dwell_ms / 20) - 1):
+        rig.advance(20)
+        rig.feed(distance_m=0.021, cue=m.Cue.MAINTAIN)
+        assert rig.core.step(rig.now)[0] == []
     rig.advance(20)
     rig.feed(distance_m=0.021, cue=m.Cue.MAINTAIN)
     changes, _ = rig.core.step(rig.now)
@@ -229,6 +239,32 @@ def test_the_whole_procedure_in_order() -> None:
         assert rig.phase_request(target), target
     assert rig.core.phase is P.COMPLETE
     assert allowed_next(P.COMPLETE) == (P.IDLE,)
+
+
+def test_target_reached_needs_the_target_held_without_a_break() -> None:
+    rig = Rig()
+    rig.arm()
+    rig.feed(distance_m=0.06)
+    rig.core.phase = P.NAVIGATION
+    dwell = round(rig.core.settings.target_dwell_s * 1000 / 20)  # assessments at 50 Hz
+
+    def at_target(frames: int, **feed: Any) -> list[P]:
+        seen = []
+        for _ in range(frames):
+            rig.advance(20)
+            rig.feed(distance_m=0.021, cue=m.Cue.MAINTAIN, **feed)
+            seen += [c.phase for c in rig.core.step(rig.now)[0]]
+        return seen
+
+    assert at_target(dwell - 2) == []
+    rig.advance(20)
+    rig.feed(distance_m=0.035, cue=m.Cue.MAINTAIN)  # one frame off the target: start over
+    assert at_target(dwell - 2) == []
+    assert at_target(1, confidence=0.3) == []  # not confident: start over too
+    assert at_target(dwell) == []  # the first of these starts the dwell, the last is 20 ms short
+    why = rig.core.guard(P.TARGET_REACHED, rig.now)
+    assert why is not None and "for 0.5 s" in why
+    assert at_target(1) == [P.TARGET_REACHED]
 
 
 @pytest.mark.parametrize(
