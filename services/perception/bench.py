@@ -95,7 +95,7 @@ def time_backend(
             verdict = check_frame(frame, params.frame, params.field_stop)
             assert verdict.rgb is not None, verdict.problem
             depth = backend.estimate(verdict.rgb, None)
-            core.assess(depth, (size, size), 0.1)
+            core.assess(depth, (size, size), 0.1, verdict.glare_fraction)
             elapsed = time.perf_counter() - started
             if warm:
                 warm -= 1

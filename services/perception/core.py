@@ -99,6 +99,14 @@ class FrameCheck(_Params):
         default=0.4, gt=0.0, le=1.0, description="fraction of pixels at 250+"
     )
     flat_below: float = Field(default=2.0, ge=0.0, le=255.0, description="luma std, 0-255")
+    #: Glare: a fold or the epiglottis against the tip, lit white. Above this fraction of the
+    #: field stop at luma >= ``glare_luma`` the frame shows no carina (its "openings" are the
+    #: depth network's reading of the glare): in 1372 frames of five closed-loop trials with
+    #: the tip in the trachea none had any such pixel; in the pharynx and larynx up to 26 %,
+    #: and one such view (21-28 %) read as a carina 8 mm ahead, 128 mm from the true one,
+    #: locked on the odometry and took a trial to a tube in the larynx (docs/perception.md).
+    glare_luma: float = Field(default=220.0, gt=0.0, le=255.0)
+    glare_above: float = Field(default=0.05, gt=0.0, le=1.0, description="of the field stop")
 
 
 class ZoneParams(_Params):
@@ -315,6 +323,7 @@ def calibrate(u: float, knots: tuple[tuple[float, float], ...]) -> float:
 class FrameVerdict:
     rgb: np.ndarray | None  # uint8 H x W x 3 when usable
     problem: str | None  # None, or what is wrong with it
+    glare_fraction: float = 0.0  # of the field stop at luma >= FrameCheck.glare_luma
 
 
 def check_frame(frame: ImageFrame, params: FrameCheck, field_stop: float = 0.80) -> FrameVerdict:
@@ -332,21 +341,33 @@ def check_frame(frame: ImageFrame, params: FrameCheck, field_stop: float = 0.80)
     if min(width, height) < params.min_size_px:
         return FrameVerdict(None, f"size {width}x{height} below {params.min_size_px} px")
     rgb = np.ascontiguousarray(decoded[..., ::-1])
-    problem = image_problem(rgb, params, field_stop)
-    return FrameVerdict(rgb if problem is None else None, problem)
+    problem, glare = _image_stats(rgb, params, field_stop)
+    return FrameVerdict(rgb if problem is None else None, problem, glare)
 
 
 def image_problem(rgb: np.ndarray, params: FrameCheck, field_stop: float = 0.80) -> str | None:
     """Black, saturated or flat (no structure): None if the image looks usable."""
+    return _image_stats(rgb, params, field_stop)[0]
+
+
+def _image_stats(
+    rgb: np.ndarray, params: FrameCheck, field_stop: float
+) -> tuple[str | None, float]:
+    """(what makes the image unusable or None, its glare fraction)."""
     if max(rgb.shape[:2]) > WORK_PX:  # the statistics need no more pixels than this
         rgb = cv2.resize(rgb, (WORK_PX, WORK_PX), interpolation=cv2.INTER_AREA)
     mask = field_stop_mask(rgb.shape[0], rgb.shape[1], field_stop)
     luma = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)[mask].astype(np.float32)
     if luma.size == 0:
-        return "empty field stop"
+        return "empty field stop", 0.0
+    glare = float(np.mean(luma >= params.glare_luma))
+    return _luma_problem(rgb[mask], luma, params), glare
+
+
+def _luma_problem(pixels: np.ndarray, luma: np.ndarray, params: FrameCheck) -> str | None:
     if float(luma.mean()) < params.black_below:
         return "black"
-    if float(np.mean(rgb[mask].max(axis=1) >= 250)) > params.saturated_above:
+    if float(np.mean(pixels.max(axis=1) >= 250)) > params.saturated_above:
         return "saturated"
     if float(luma.std()) < params.flat_below:
         return "flat"
@@ -840,8 +861,14 @@ class PerceptionCore:
         return Assessment(None, Zone.UNKNOWN, Cue.NONE, None, None, 0.0, False, problem)
 
     def assess(
-        self, depth: DepthMap, frame_size: tuple[int, int], insertion_m: float | None
+        self,
+        depth: DepthMap,
+        frame_size: tuple[int, int],
+        insertion_m: float | None,
+        glare_fraction: float = 0.0,
     ) -> Assessment:
+        """``glare_fraction``: the frame's (:class:`FrameVerdict`); above
+        ``frame.glare_above`` no carina is read in it."""
         p = self.params
         lumen = lumen_centre(
             depth.depth,
@@ -852,6 +879,8 @@ class PerceptionCore:
             principal_offset_px=p.principal_offset_px,
         )
         carina = find_carina(depth.depth, p.carina, p.field_stop)
+        if carina.detected and glare_fraction > p.frame.glare_above:
+            carina = replace(carina, detected=False, confidence=0.0)  # a fold lit white
         if self.metric:
             u, u_open = carina.ridge_depth, carina.opening_depth
         else:

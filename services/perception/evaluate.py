@@ -117,7 +117,7 @@ def run_sequence(
             result = core.bad_frame(verdict.problem or "bad")
         else:
             depth = backend.estimate(verdict.rgb, sample.depth_m)
-            result = core.assess(depth, (width, height), sample.insertion_m)
+            result = core.assess(depth, (width, height), sample.insertion_m, verdict.glare_fraction)
         seconds = time.perf_counter() - started
         truth_lumen = lumen_centre(
             sample.depth_m,

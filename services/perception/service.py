@@ -119,7 +119,10 @@ class PerceptionNode:
         else:
             depth = self._backend.estimate(verdict.rgb)
             result = self._core.assess(
-                depth, (frame.width_px, frame.height_px), self._insertion_m(now_mono_ns)
+                depth,
+                (frame.width_px, frame.height_px),
+                self._insertion_m(now_mono_ns),
+                verdict.glare_fraction,
             )
         self._assessment.send(
             frame_seq=frame.header.seq,

@@ -439,6 +439,27 @@ def test_a_good_frame_passes_the_checks() -> None:
     assert verdict.rgb.shape == (SIZE, SIZE, 3)
 
 
+def test_glare_is_measured_and_no_carina_is_read_through_it() -> None:
+    """A fold against the tip lit white: the frame is usable, but its glare fraction says
+    that the depth map's "openings" there are no carina."""
+    checks = FrameCheck()
+    clean = check_frame(frame(jpeg(airway_picture())), checks)
+    assert clean.glare_fraction == 0.0
+    picture = airway_picture()
+    picture[:, : SIZE // 3] = (236, 232, 230)  # a third of the view white, not saturated
+    glared = check_frame(frame(jpeg(picture)), checks)
+    assert glared.problem is None and glared.rgb is not None
+    assert glared.glare_fraction > checks.glare_above
+    carina = DepthMap(airway_depth(0.025, 0.009), metric=False)
+    seen = PerceptionCore(PerceptionParams()).assess(carina, (SIZE, SIZE), 0.2, 0.0)
+    assert seen.carina_detected
+    blind = PerceptionCore(PerceptionParams()).assess(
+        carina, (SIZE, SIZE), 0.2, glared.glare_fraction
+    )
+    assert not blind.carina_detected and blind.carina_distance_m is None
+    assert blind.zone is not Zone.III and blind.confidence < 0.5
+
+
 def test_a_wall_filling_the_view_is_unknown_not_advance() -> None:
     """No carina and no deep lumen (the tip against the wall): no distance, no Advance."""
     core = PerceptionCore(PerceptionParams())
