@@ -62,6 +62,10 @@ def _plots(out_dir: Path, results: Sequence[TrialResult]) -> list[str]:
         if pairs:
             ax.boxplot([[a for a, _ in pairs], [b for _, b in pairs]])
             ax.set_xticks([1, 2], ["full system", condition])
+        else:  # say why the panel is empty rather than leave bare axes
+            ax.text(0.5, 0.5, f"no {condition} repeats\nin this run", ha="center", va="center")
+            ax.set_xticks([])
+            ax.set_yticks([])
         ax.set_title(title)
     fig.tight_layout()
     path = out_dir / "experiment.png"
