@@ -346,15 +346,11 @@ def check_frame(frame: ImageFrame, params: FrameCheck, field_stop: float = 0.80)
     return FrameVerdict(rgb if problem is None else None, problem, glare)
 
 
-def image_problem(rgb: np.ndarray, params: FrameCheck, field_stop: float = 0.80) -> str | None:
-    """Black, saturated or flat (no structure): None if the image looks usable."""
-    return _image_stats(rgb, params, field_stop)[0]
-
-
 def _image_stats(
     rgb: np.ndarray, params: FrameCheck, field_stop: float
 ) -> tuple[str | None, float]:
-    """(what makes the image unusable or None, its glare fraction)."""
+    """(black, saturated or flat - what makes the image unusable - or None; its glare
+    fraction)."""
     if max(rgb.shape[:2]) > WORK_PX:  # the statistics need no more pixels than this
         rgb = cv2.resize(rgb, (WORK_PX, WORK_PX), interpolation=cv2.INTER_AREA)
     mask = field_stop_mask(rgb.shape[0], rgb.shape[1], field_stop)
@@ -362,17 +358,13 @@ def _image_stats(
     if luma.size == 0:
         return "empty field stop", 0.0
     glare = float(np.mean(luma >= params.glare_luma))
-    return _luma_problem(rgb[mask], luma, params), glare
-
-
-def _luma_problem(pixels: np.ndarray, luma: np.ndarray, params: FrameCheck) -> str | None:
     if float(luma.mean()) < params.black_below:
-        return "black"
-    if float(np.mean(pixels.max(axis=1) >= 250)) > params.saturated_above:
-        return "saturated"
+        return "black", glare
+    if float(np.mean(rgb[mask].max(axis=1) >= 250)) > params.saturated_above:
+        return "saturated", glare
     if float(luma.std()) < params.flat_below:
-        return "flat"
-    return None
+        return "flat", glare
+    return None, glare
 
 
 def frame_fields(

@@ -328,11 +328,10 @@ class TeleopCore:
         fob_m_s = fob_m_s if stick in ("fob", "fob_out") else 0.0
         tip: Vec3 | None = None
         tendons: Tendons | None = None
-        if out:
-            pass  # the axis directly, nothing steered
-        elif self.mode == "mpc":
+        steered = not out  # out through the placed tube: the axis directly, nothing steered
+        if steered and self.mode == "mpc":
             tip = tip_velocity(mp, state.hat, fob_m_s)
-        else:
+        elif steered:
             tendons = self._steer_tendons(state.hat, dt)
         fob = self._lease("fob", fob_m_s if out or self.mode == "baseline" else 0.0)
 
