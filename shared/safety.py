@@ -18,6 +18,11 @@ from dataclasses import dataclass, field
 #: one. The supervisor and every actuator driver hold to it (their configs default to it).
 ESTOP_RESET_SOURCES: tuple[str, ...] = ("console", "estop", "operator")
 
+#: The tendon driver's own cap per tendon (30 N on the 6 mm pulley), N·m: the default of the
+#: driver's cap, the supervisor's clamp, teleop's full hat and the lockstep rig (which
+#: stands in for the driver in trials).
+TENDON_MAX_TORQUE_NM = 0.18
+
 
 def reset_refused(engaged: bool, source: str, reset_sources: Sequence[str]) -> bool:
     """True for a reset (``engaged`` False) from a source that may not reset."""

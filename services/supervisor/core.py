@@ -57,6 +57,7 @@ from bris.schemas.base import Header, Message
 from bris.schemas.topics import Topics
 from bris.shared.safety import (
     ESTOP_RESET_SOURCES,
+    TENDON_MAX_TORQUE_NM,
     Arrival,
     EStopLatch,
     InsertionJam,
@@ -157,7 +158,9 @@ class _Section(BaseModel):
 class TendonLimits(_Section):
     #: the tendon driver's own cap (30 N on a 6 mm pulley): at 0.15 the tip could not bend
     #: round a constrained airway's laryngeal inlet (docs/safety.md, *Limits*)
-    max_torque_nm: float = Field(default=0.18, gt=0.0, le=1.0, description="clamp, per tendon")
+    max_torque_nm: float = Field(
+        default=TENDON_MAX_TORQUE_NM, gt=0.0, le=1.0, description="clamp, per tendon"
+    )
     fallback_max_torque_nm: float = Field(
         default=0.08, gt=0.0, le=1.0, description="clamp for baseline requests without MPC"
     )

@@ -49,6 +49,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from bris.schemas.messages import TENDON_COUNT, Phase
+from bris.shared.safety import TENDON_MAX_TORQUE_NM
 
 Vec3 = tuple[float, float, float]
 Tendons = tuple[float, float, float, float]
@@ -94,7 +95,9 @@ class Mapping(BaseModel):
     tip_speed_m_s: float = Field(default=0.005, gt=0.0, le=0.05, description="hat, mpc mode")
     tip_frame: str = Field(default="fob_camera", min_length=1, max_length=64)
     tendon_rate_nm_s: float = Field(default=0.05, gt=0.0, le=1.0, description="hat, baseline")
-    tendon_max_nm: float = Field(default=0.18, gt=0.0, le=1.0, description="the supervisor's")
+    tendon_max_nm: float = Field(
+        default=TENDON_MAX_TORQUE_NM, gt=0.0, le=1.0, description="the supervisor's clamp"
+    )
     tendon_pretension_nm: float = Field(default=0.0, ge=0.0, le=0.1)
     advance_axis: Literal[0, 1, 2] = Field(
         default=1, description="the stick axis that advances the FOB or the ET tube (phase)"

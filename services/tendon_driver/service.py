@@ -71,6 +71,7 @@ from bris.services.tendon_driver.dynamixel_io import (
     StartupError,
 )
 from bris.shared.clock import Clock
+from bris.shared.safety import TENDON_MAX_TORQUE_NM
 from bris.shared.service import ActuatorConfig, Runtime, ServiceDefinition, estop_admitted
 
 log = logging.getLogger(__name__)
@@ -112,7 +113,7 @@ class TendonDriverConfig(ActuatorConfig):
         description="Current Limit (38) written to EEPROM: the servo's own backstop",
     )
     max_torque_nm: Tendon4Float = Field(
-        default=(0.18, 0.18, 0.18, 0.18),
+        default=(TENDON_MAX_TORQUE_NM,) * 4,
         description="driver's own cap per tendon, N·m (0.18 N·m = 30 N at r = 6 mm)",
     )
     pull_sign: tuple[int, int, int, int] = Field(

@@ -26,7 +26,7 @@ from bris.schemas.topics import Topics
 from bris.services.sim.airway import load_spec
 from bris.services.sim.sensors import ShapeSensor, ShapeSensorParams, endoscope_image
 from bris.services.sim.world import SimWorld
-from bris.shared.safety import ESTOP_RESET_SOURCES, reset_refused
+from bris.shared.safety import ESTOP_RESET_SOURCES, TENDON_MAX_TORQUE_NM, reset_refused
 from bris.shared.service import LoopConfig, Runtime, ServiceDefinition
 
 log = logging.getLogger(__name__)
@@ -45,7 +45,9 @@ class LockstepRigConfig(LoopConfig):
     jpeg_quality: int = Field(default=85, ge=10, le=100)
     state_hz: float = Field(default=50.0, gt=0.0, le=500.0, description="tendon and axes")
     tendon_deadline_s: float = Field(default=0.1, gt=0.0)
-    max_torque_nm: float = Field(default=0.3, gt=0.0, le=3.0)
+    max_torque_nm: float = Field(
+        default=TENDON_MAX_TORQUE_NM, gt=0.0, le=3.0, description="the tendon driver's cap"
+    )
     axis_lease_s: float = Field(default=0.25, gt=0.0)
     #: the deployed rig's soft limits (the linear driver's and the supervisor's defaults)
     fob_travel_m: tuple[float, float] = Field(
