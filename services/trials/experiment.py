@@ -37,6 +37,9 @@ PAPER = {
     "success_rate": 1.0,
     "depth_mae_mm": 2.4,
     "depth_sd_mm": 1.1,
+    # every one of the paper's trials succeeded: its figure is over the successful ones too
+    "depth_mae_mm_successful": 2.4,
+    "depth_sd_mm_successful": 1.1,
     "within_20mm": 0.98,
     "variance_reduction": 0.46,
     "ablation_wall_contacts_increase": 0.52,
@@ -177,6 +180,9 @@ def summarise(results: Sequence[TrialResult]) -> dict[str, Any]:
     """The figures the issue names (definitions in :mod:`~bris.services.trials.metrics`)."""
     guided = [r for r in results if r.condition == "guided"]
     depth = [abs(r.depth_error_mm) for r in guided if r.depth_error_mm is not None]
+    depth_successful = [
+        abs(r.depth_error_mm) for r in guided if r.success and r.depth_error_mm is not None
+    ]
     placed = [r.placement_error_mm for r in guided if r.placement_error_mm is not None]
     base_pairs = _paired(results, "baseline")
     ablation_pairs = _paired(results, "unguided")
@@ -197,6 +203,11 @@ def summarise(results: Sequence[TrialResult]) -> dict[str, Any]:
         "success_rate": sum(r.success for r in guided) / len(guided) if guided else None,
         "depth_mae_mm": statistics.fmean(depth) if depth else None,
         "depth_sd_mm": statistics.stdev(depth) if len(depth) >= 2 else None,
+        # a tube placed in the wrong place is in the figures above, not in these
+        "depth_mae_mm_successful": statistics.fmean(depth_successful) if depth_successful else None,
+        "depth_sd_mm_successful": statistics.stdev(depth_successful)
+        if len(depth_successful) >= 2
+        else None,
         "within_20mm": (sum(abs(p) <= 20.0 for p in placed) / len(placed)) if placed else None,
         "placement_error_mean_mm": _mean(placed),
         # 1 − var(guided)/var(baseline), over the paired trials

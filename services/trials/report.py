@@ -13,6 +13,8 @@ ROWS = (
     ("success_rate", "success rate", "{:.0%}"),
     ("depth_mae_mm", "depth error, mean (mm)", "{:.1f}"),
     ("depth_sd_mm", "depth error, SD (mm)", "{:.1f}"),
+    ("depth_mae_mm_successful", "depth error of the successful trials, mean (mm)", "{:.1f}"),
+    ("depth_sd_mm_successful", "depth error of the successful trials, SD (mm)", "{:.1f}"),
     ("within_20mm", "within ±20 mm of the target", "{:.0%}"),
     ("variance_reduction", "joystick variance reduction vs baseline", "{:.0%}"),
     ("ablation_wall_contacts_increase", "wall contacts without guidance", "{:+.0%}"),

@@ -68,16 +68,19 @@ def test_summary_figures() -> None:
         result("guided", 1, depth_error_mm=-1.0, stick_variance=0.1),
         result("guided", 2, depth_error_mm=3.0, placement_error_mm=25.0, stick_variance=0.2),
         result("guided", 3, success=False, endobronchial=True, depth_error_mm=None),
+        result("guided", 4, success=False, depth_error_mm=-40.0, placement_error_mm=-60.0),
         result("baseline", 1, stick_variance=0.2),
         result("baseline", 2, stick_variance=0.4),
         result("unguided", 1, wall_contacts=3, corrective_withdrawals=2),
     ]
     s = summarise(results)
-    assert s["trials"] == 3
-    assert s["success_rate"] == pytest.approx(2 / 3)
-    assert s["depth_mae_mm"] == pytest.approx(2.0)  # |−1| and |3|
-    assert s["depth_sd_mm"] == pytest.approx(2**0.5)
-    assert s["within_20mm"] == pytest.approx(2 / 3)
+    assert s["trials"] == 4
+    assert s["success_rate"] == pytest.approx(2 / 4)
+    assert s["depth_mae_mm"] == pytest.approx(44 / 3)  # |−1|, |3| and the failure's |−40|
+    assert s["depth_mae_mm_successful"] == pytest.approx(2.0)  # |−1| and |3|
+    assert s["depth_sd_mm_successful"] == pytest.approx(2**0.5)
+    assert s["depth_sd_mm"] > 20.0
+    assert s["within_20mm"] == pytest.approx(2 / 4)
     assert s["variance_reduction"] == pytest.approx(1 - 0.15 / 0.3)  # paired on seeds 1, 2
     assert s["ablation_wall_contacts_increase"] == pytest.approx(0.5)  # 3 vs 2 on seed 1
     assert s["ablation_withdrawals_increase"] == pytest.approx(1.0)
