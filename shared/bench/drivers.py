@@ -16,6 +16,8 @@ Goal Current lands in a servo's register:
   four servos, over ``ESTOP_TRIALS`` engage/reset cycles after the command window;
 - ``state_rate_hz``: ``state/tendon`` messages with ``connected=True`` received here per
   second over the same window (the driver's loop publishes one per successful bus cycle).
+- ``driver_cpu_share``: the driver process' CPU time (user + system) over the command
+  window, as a fraction of one core.
 
 Over a pty the emulator answers in well under a millisecond, far faster than a 1 Mbaud line
 (a four-servo Sync Read is ~1 ms of line time there); these are the driver's own costs.
@@ -41,6 +43,7 @@ from bris.schemas import messages as m
 from bris.schemas.topics import Topics
 from bris.services.sim.wire.dynamixel_bus import DynamixelBus, xm430_bus
 from bris.services.sim.wire.pty_device import PtyDevice
+from bris.shared.bench.stats import cpu_seconds
 from bris.shared.launch import Launcher
 
 DEFAULT_SECONDS = 10.0
@@ -176,7 +179,7 @@ def run(seconds: float) -> dict[str, Any]:
         health = launcher.bus.latest(Topics.HEALTH, name=SERVICE)
         commands = launcher.bus.publisher(Topics.TENDON_APPROVED)
         _say(f"starting {SERVICE} on {pty.port}")
-        launcher.start(SERVICE, [f"port={pty.port}"])
+        driver = launcher.start(SERVICE, [f"port={pty.port}"])
         launcher.wait_alive([SERVICE])
         deadline = time.monotonic() + 10.0
         while not any(s.connected and s.torque_enabled for _, s in list(states)):
@@ -192,7 +195,10 @@ def run(seconds: float) -> dict[str, Any]:
         end_ns = window_start_ns + round(seconds * 1e9)
         rng = np.random.default_rng(0)
         k = 0
+        driver_cpu_s: float | None = None
         while (now := time.monotonic_ns()) < end_ns:
+            if driver_cpu_s is None and now >= window_start_ns:
+                driver_cpu_s = -cpu_seconds(driver.pid)
             units = 1 + k % CYCLE
             torque = units * CURRENT_UNIT_A * kt
             message = commands.send(torque_nm=np.full(m.TENDON_COUNT, torque))
@@ -204,6 +210,8 @@ def run(seconds: float) -> dict[str, Any]:
             # phase of its period only.
             next_ns = start_ns + k * period_ns + int(rng.integers(0, period_ns // 2))
             time.sleep(max(0.0, (next_ns - time.monotonic_ns()) / 1e9))
+        if driver_cpu_s is not None:
+            driver_cpu_s += cpu_seconds(driver.pid)
         time.sleep(0.3)  # the last commands land
         last_health = health.get()
         estop_ns = _estop_latencies(launcher, watch)
@@ -237,6 +245,8 @@ def run(seconds: float) -> dict[str, Any]:
         "loop_hz": config.loop_hz,
         "driver_loop_rate_hz": last_health.loop_rate_hz if last_health else math.nan,
         "driver_deadline_misses": last_health.deadline_misses if last_health else -1,
+        # the driver process' CPU time over the command window, as a fraction of one core
+        "driver_cpu_share": driver_cpu_s / seconds if driver_cpu_s is not None else math.nan,
         "command_hz": COMMAND_HZ,
         "seconds": seconds,
         "device": "emulated XM430-W210-T bus (4 servos) on a pty, in the bench process",

@@ -32,6 +32,7 @@ from bris.schemas.topics import Topics
 from bris.services.recorder.core import read_header
 from bris.services.recorder.tools import RecordingReader, verify_report
 from bris.shared.bench.recorder_load import SOURCE
+from bris.shared.bench.stats import cpu_seconds
 from bris.shared.launch import Launcher
 
 DEFAULT_SECONDS = 12.0
@@ -40,15 +41,6 @@ SCALE = 10.0
 RECORDER = "recorder"
 #: After the load stops, how long the recorder may take to drain its backlog.
 DRAIN_TIMEOUT_S = 30.0
-
-
-def cpu_seconds(pid: int) -> float:
-    """User + system CPU time of a process so far (Linux /proc)."""
-    stat = Path(f"/proc/{pid}/stat").read_text()
-    # The command name (field 2) may hold spaces; the fields after its ')' are fixed.
-    fields = stat[stat.rindex(")") + 2 :].split()
-    utime, stime = int(fields[11]), int(fields[12])
-    return (utime + stime) / os.sysconf("SC_CLK_TCK")
 
 
 def _rusage(who: int = resource.RUSAGE_SELF) -> float:

@@ -3,7 +3,10 @@ e-stop goes out between packets, cutting a receive wait short."""
 
 from __future__ import annotations
 
+import os
 import threading
+import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -13,6 +16,7 @@ from bris.services.sim.wire.dynamixel_protocol import build_status
 from bris.services.sim.wire.pty_device import PtyDevice
 from bris.services.tendon_driver.dynamixel_io import (
     STATUS_BLOCK,
+    BoundedPortHandler,
     CommError,
     DynamixelIO,
     LengthCheckedPacketHandler,
@@ -175,3 +179,51 @@ def test_without_an_estop_a_missing_reply_still_fails_after_its_retries(tmp_path
             io.close()
     assert io.retries == 1 and io.interrupts == 0
     assert len(calls) == 2  # the hook ran before each attempt
+
+
+@pytest.fixture
+def pty_port() -> Iterator[tuple[int, BoundedPortHandler]]:
+    """A bare pty: the port handler on its slave end, the test writing to its master."""
+    master, slave = os.openpty()
+    port = BoundedPortHandler(os.ttyname(slave), latency_timer_ms=16.0, write_timeout_s=0.1)
+    assert port.openPort() and port.setBaudRate(1_000_000)
+    try:
+        yield master, port
+    finally:
+        port.closePort()
+        os.close(master)
+        os.close(slave)
+
+
+def test_an_empty_read_waits_for_the_reply_instead_of_returning_at_once(
+    pty_port: tuple[int, BoundedPortHandler],
+) -> None:
+    master, port = pty_port
+    port.wait_slice_s = 1.0  # one wait covers the reply's arrival
+    port.setPacketTimeoutMillis(2000.0)
+    timer = threading.Timer(0.05, os.write, (master, b"\xff\xff\xfd"))
+    timer.start()
+    began = time.monotonic()
+    data = port.readPort(11)
+    timer.join()
+    assert data == b"\xff\xff\xfd"  # the SDK's own readPort would have returned b"" at once
+    assert 0.04 <= time.monotonic() - began < 0.9  # woken by the bytes, not by the slice
+
+
+def test_the_wait_ends_at_the_packet_deadline_and_at_once_on_an_urgent_estop(
+    pty_port: tuple[int, BoundedPortHandler],
+) -> None:
+    _, port = pty_port
+    port.wait_slice_s = 1.0
+    port.setPacketTimeoutMillis(30.0)
+    began = time.monotonic()
+    assert port.readPort(11) == b""
+    assert 0.02 <= time.monotonic() - began < 0.5  # the 30 ms deadline, not the 1 s slice
+    port.urgent = threading.Event()
+    port.urgent.set()
+    port.latency_timer_ms = 200.0
+    port.setPacketTimeout(11)  # a 402 ms timeout; the replies' line time ≈ 1 ms
+    time.sleep(0.005)  # past the line time
+    began = time.monotonic()
+    assert port.readPort(11) == b""
+    assert time.monotonic() - began < 0.2  # not the 0.4 s to the deadline
