@@ -60,6 +60,24 @@ def estop_admitted(message: EStop, reset_sources: Sequence[str]) -> bool:
     return True
 
 
+def stop_worker(
+    thread: threading.Thread | None,
+    closing: threading.Event,
+    wake: threading.Event,
+    what: str,
+    timeout_s: float = 2.0,
+) -> None:
+    """Stop a node's worker thread from its ``close``: flag it, wake it, join it for at most
+    ``timeout_s`` (a hung worker must not hold the process' exit), and say if it hung."""
+    if thread is None:
+        return
+    closing.set()
+    wake.set()
+    thread.join(timeout=timeout_s)
+    if thread.is_alive():
+        log.warning("%s did not stop within %.0f s", what, timeout_s)
+
+
 class Node(Protocol):
     def step(self, now_mono_ns: int) -> None:
         """One iteration of the service's loop; must not block for long."""

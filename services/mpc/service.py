@@ -60,7 +60,7 @@ from bris.services.mpc.loading import load_model
 from bris.services.mpc.problem import Lumen
 from bris.services.mpc.threads import single_thread_blas
 from bris.shared.clock import is_lockstep
-from bris.shared.service import LoopConfig, Runtime, ServiceDefinition
+from bris.shared.service import LoopConfig, Runtime, ServiceDefinition, stop_worker
 
 log = logging.getLogger(__name__)
 
@@ -295,12 +295,7 @@ class MpcNode:
 
     def close(self) -> None:
         thread, self._thread = self._thread, None
-        if thread is not None:
-            self._closing.set()
-            self._wake.set()
-            thread.join(timeout=2.0)
-            if thread.is_alive():
-                log.warning("the mpc control thread did not stop within 2 s")
+        stop_worker(thread, self._closing, self._wake, "the mpc control thread")
 
 
 DEFINITION = ServiceDefinition(

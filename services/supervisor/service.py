@@ -44,7 +44,7 @@ from bris.services.supervisor.core import (
 )
 from bris.shared.bus import LatestReader, Publisher
 from bris.shared.clock import Clock, is_lockstep
-from bris.shared.service import LoopConfig, Runtime, ServiceDefinition
+from bris.shared.service import LoopConfig, Runtime, ServiceDefinition, stop_worker
 
 log = logging.getLogger("bris.supervisor")
 
@@ -335,12 +335,7 @@ class SupervisorNode:
 
     def close(self) -> None:
         thread, self._gate_thread = self._gate_thread, None
-        if thread is not None:
-            self._closing.set()
-            self._wake.set()
-            thread.join(timeout=2.0)
-            if thread.is_alive():
-                log.warning("the supervisor's gate thread did not stop within 2 s")
+        stop_worker(thread, self._closing, self._wake, "the supervisor's gate thread")
 
 
 DEFINITION = ServiceDefinition(

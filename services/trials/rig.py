@@ -26,8 +26,10 @@ from bris.schemas.topics import Topics
 from bris.services.sim.airway import load_spec
 from bris.services.sim.sensors import ShapeSensor, ShapeSensorParams, endoscope_image
 from bris.services.sim.world import SimWorld
+from bris.services.tendon_driver.service import TendonDriverConfig
 from bris.shared.safety import ESTOP_RESET_SOURCES, TENDON_MAX_TORQUE_NM, reset_refused
 from bris.shared.service import LoopConfig, Runtime, ServiceDefinition
+from bris.shared.wire.stepper import KEEPALIVE_DEFAULT_MS
 
 log = logging.getLogger(__name__)
 
@@ -44,11 +46,17 @@ class LockstepRigConfig(LoopConfig):
     camera_height_px: int = Field(default=256, ge=16, le=1080)
     jpeg_quality: int = Field(default=85, ge=10, le=100)
     state_hz: float = Field(default=50.0, gt=0.0, le=500.0, description="tendon and axes")
-    tendon_deadline_s: float = Field(default=0.1, gt=0.0)
+    tendon_deadline_s: float = Field(
+        default=TendonDriverConfig.model_fields["command_deadline_s"].default,
+        gt=0.0,
+        description="the tendon driver's command deadline",
+    )
     max_torque_nm: float = Field(
         default=TENDON_MAX_TORQUE_NM, gt=0.0, le=3.0, description="the tendon driver's cap"
     )
-    axis_lease_s: float = Field(default=0.25, gt=0.0)
+    axis_lease_s: float = Field(
+        default=KEEPALIVE_DEFAULT_MS / 1e3, gt=0.0, description="the stepper board's lease"
+    )
     #: the deployed rig's soft limits (the linear driver's and the supervisor's defaults)
     fob_travel_m: tuple[float, float] = Field(
         default=(0.0, m.FOB_AXIS_MAX_M), description="soft limits"

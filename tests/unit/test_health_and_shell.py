@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import itertools
+import logging
 import os
 import threading
+import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
@@ -18,7 +20,13 @@ from bris.shared.bus import Bus, MemoryNetwork, MemoryTransport, QueueReader, St
 from bris.shared.clock import ManualClock
 from bris.shared.config import ServiceConfig
 from bris.shared.health import HealthTracker
-from bris.shared.service import Runtime, ServiceDefinition, ServiceHost, apply_realtime_priority
+from bris.shared.service import (
+    Runtime,
+    ServiceDefinition,
+    ServiceHost,
+    apply_realtime_priority,
+    stop_worker,
+)
 from tests import bus_samples as samples
 from tests.shell_probe_service import NAME, ProbeConfig, ProbeNode
 
@@ -321,3 +329,28 @@ def test_realtime_priority_is_validated() -> None:
     with pytest.raises(ValidationError):
         ServiceConfig(realtime_priority=99)
     assert ServiceConfig(realtime_priority=20).realtime_priority == 20
+
+
+def test_stop_worker_wakes_and_joins_a_worker_and_bounds_a_hung_one(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    closing, wake = threading.Event(), threading.Event()
+
+    def worker() -> None:
+        while not closing.is_set():
+            wake.wait(10.0)  # would sleep 10 s without the wake
+            wake.clear()
+
+    thread = threading.Thread(target=worker)
+    thread.start()
+    began = time.monotonic()
+    stop_worker(thread, closing, wake, "the test worker")
+    assert not thread.is_alive() and time.monotonic() - began < 5.0
+    release = threading.Event()
+    hung = threading.Thread(target=release.wait, daemon=True)
+    hung.start()
+    with caplog.at_level(logging.WARNING, logger="bris.service"):
+        stop_worker(hung, threading.Event(), threading.Event(), "the hung worker", 0.05)
+    assert hung.is_alive() and "the hung worker did not stop" in caplog.text
+    release.set()
+    stop_worker(None, closing, wake, "nothing")  # no thread: nothing to do
