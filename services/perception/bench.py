@@ -9,7 +9,6 @@ reason. Depth Anything V2 Small's architecture is also timed with random weights
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 from typing import Any
@@ -22,6 +21,7 @@ from bris.services.perception.backends import (
     DepthBackend,
     make_backend,
 )
+from bris.shared.output import print_figures
 
 SIZES = (256, 518)
 
@@ -136,9 +136,5 @@ def main(as_json: bool, seconds: float | None) -> int:
             **time_backend(random_small, frames, per_size),
         }
     report["unavailable"] = unavailable
-    if as_json:
-        print(json.dumps(report))
-    else:
-        for name, figures in report.items():
-            print(f"{name}: {figures}")
+    print_figures(report, as_json)
     return 0

@@ -41,7 +41,6 @@ a few frames above the glottis (the pharynx), scored as Zone I with no carina
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 from dataclasses import dataclass
@@ -59,6 +58,7 @@ from bris.services.perception.core import (
 )
 from bris.services.perception.dataset import Sample, render_sequence
 from bris.services.sim.airway import AirwaySpecError
+from bris.shared.output import print_figures
 
 ZONES = (Zone.I, Zone.II, Zone.III, Zone.UNKNOWN)
 #: Bumped when the evaluation's stations change (a cache of older renders is not reused).
@@ -325,9 +325,5 @@ def main(
     except (AirwaySpecError, BackendUnavailableError, ValueError) as exc:
         print(f"bris perception eval: {exc}", file=sys.stderr)
         return 2
-    if as_json:
-        print(json.dumps(report))
-    else:
-        for key, value in report.items():
-            print(f"{key:20s} {value}")
+    print_figures(report, as_json)
     return 0
