@@ -43,13 +43,40 @@ def _plots(out_dir: Path, results: Sequence[TrialResult]) -> list[str]:
 
     names: list[str] = []
     guided = [r for r in results if r.condition == "guided"]
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    fig, axes = plt.subplots(1, 4, figsize=(17, 3.6))
+    # Placements of the tubes that were railroaded (a tube never advanced would put its
+    # resting place, 20 cm up, on the same axis and hide the spread that matters).
+    placed = [r for r in guided if r.depth_error_mm is not None]
     for airway in sorted({r.airway for r in guided}):
-        errors = [r.placement_error_mm for r in guided if r.airway == airway]
-        axes[0].hist([e for e in errors if e is not None], bins=12, alpha=0.6, label=airway)
+        errors = [r.placement_error_mm for r in placed if r.airway == airway]
+        axes[0].hist(
+            [e for e in errors if e is not None], bins=12, range=(-30, 30), alpha=0.6, label=airway
+        )
     axes[0].axvspan(-20, 20, color="green", alpha=0.08, label="±20 mm")
-    axes[0].set(title="final ET placement − target", xlabel="mm", ylabel="trials")
+    axes[0].set(title="final ET placement − target, tubes placed", xlabel="mm", ylabel="trials")
+    axes[0].text(
+        0.02,
+        0.95,
+        f"{len(guided) - len(placed)} of {len(guided)} not placed",
+        transform=axes[0].transAxes,
+        va="top",
+        fontsize=8,
+    )
     axes[0].legend(fontsize=8)
+    # How far the failed trials got: the FOB tip's closest approach to the carina.
+    failed = [r for r in guided if not r.success]
+    for airway in sorted({r.airway for r in failed}):
+        reach = [r.fob_closest_carina_mm for r in failed if r.airway == airway]
+        axes[3].hist(
+            [d for d in reach if d is not None], bins=10, range=(0, 250), alpha=0.6, label=airway
+        )
+    axes[3].axvline(20, color="green", lw=1, label="target, 20 mm")
+    axes[3].set(
+        title=f"failed guided trials ({len(failed)}): FOB's closest approach",
+        xlabel="mm above the carina",
+        ylabel="trials",
+    )
+    axes[3].legend(fontsize=8)
     by_key = {(r.airway, r.seed, r.condition): r for r in results}
     for condition, ax, field, title in (
         ("baseline", axes[1], "stick_variance", "joystick variance, fine positioning"),
