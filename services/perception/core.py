@@ -104,8 +104,8 @@ class FrameCheck(_Params):
     #: depth network's reading of the glare): in 1372 frames (every third) of seven recorded
     #: trials with the tip in the trachea none had any such pixel; in the pharynx and larynx
     #: up to 26 %, and one such view (21-28 %) read as a carina 8 mm ahead, 128 mm from the
-    #: true one,
-    #: locked on the odometry and took a trial to a tube in the larynx (docs/perception.md).
+    #: true one, locked on the odometry and took a trial to a tube in the larynx
+    #: (docs/perception.md).
     glare_luma: float = Field(default=220.0, gt=0.0, le=255.0)
     glare_above: float = Field(default=0.05, gt=0.0, le=1.0, description="of the field stop")
 
