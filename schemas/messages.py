@@ -182,6 +182,12 @@ class JoystickState(Message):
 
 # --- robot arm ----------------------------------------------------------------------------
 
+#: The two named waypoints of the procedure (the arm driver's defaults, teleop's waypoint
+#: buttons, the supervisor's arm guards): the approach pose in front of the mouthpiece, and
+#: home, where the arm starts and returns to in the retraction.
+APPROACH_WAYPOINT = "approach"
+HOME_WAYPOINT = "home"
+
 
 class ArmState(Message):
     position_m: Vector3
@@ -190,6 +196,11 @@ class ArmState(Message):
     mode: ArmMode
     waypoint: Name | None = Field(default=None, description="waypoint being moved to")
     fault: Text | None = None
+    at_waypoint: Name | None = Field(
+        default=None,
+        description="the named waypoint the arm is at: within the driver's arrival tolerance "
+        "of its position, stopped, with no move under way (None: at none)",
+    )
 
     @model_validator(mode="after")
     def _unit_quaternion(self) -> ArmState:

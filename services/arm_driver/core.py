@@ -18,6 +18,11 @@ The contract, decided here:
 - **Waypoints** run to their end without a deadline (they carry their own end point); a
   velocity command pre-empts one. Arrival is within ``arrive_tolerance_m`` and the arm at
   rest.
+- **At a waypoint** (``ArmState.at_waypoint``, what the supervisor's arm guards read): the
+  configured waypoint whose position the arm is within ``arrive_tolerance_m`` of (the
+  nearest), while the arm reads stopped and nothing would move it: no waypoint move under
+  way, no non-zero velocity sent, no fault, connected. Position only: the orientation is
+  not compared. Recomputed from every reading, so it clears as soon as the arm moves off.
 - **E-stop** stops the arm and latches: every motion command is refused until
   ``EStop(engaged=False)``. The reset moves nothing by itself.
 - **Controller errors** (the arm stopped itself) put the driver in ``fault`` mode and
@@ -34,13 +39,22 @@ from enum import StrEnum
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from bris.schemas.messages import ArmMode, ArmVelocityCommand, ArmWaypointGoal, Severity
+from bris.schemas.messages import (
+    APPROACH_WAYPOINT,
+    HOME_WAYPOINT,
+    ArmMode,
+    ArmVelocityCommand,
+    ArmWaypointGoal,
+    Severity,
+)
 from bris.services.arm_driver.backend import IDENTITY_XYZW, ArmReading, Pose
 from bris.shared.safety import CommandDeadline, EStopLatch
 
 COMPONENT = "arm-driver"
 Vec3 = tuple[float, float, float]
 ZERO: Vec3 = (0.0, 0.0, 0.0)
+#: At a waypoint: this close to its position (m), stopped (the config's default).
+ARRIVE_TOLERANCE_M = 1e-3
 
 
 class FaultCode(StrEnum):
@@ -101,8 +115,8 @@ class ArmLimits(_Settings):
 
 
 DEFAULT_WAYPOINTS: dict[str, Waypoint] = {
-    "home": Waypoint(position_m=(0.45, 0.0, 0.40)),
-    "approach": Waypoint(position_m=(0.50, 0.0, 0.25)),
+    HOME_WAYPOINT: Waypoint(position_m=(0.45, 0.0, 0.40)),
+    APPROACH_WAYPOINT: Waypoint(position_m=(0.50, 0.0, 0.25)),
 }
 
 
@@ -178,7 +192,7 @@ class ArmCore:
         waypoints: Mapping[str, Waypoint],
         *,
         command_deadline_s: float,
-        arrive_tolerance_m: float = 1e-3,
+        arrive_tolerance_m: float = ARRIVE_TOLERANCE_M,
     ) -> None:
         for name, waypoint in waypoints.items():
             if not limits.inside(np.array(waypoint.position_m)):
@@ -343,7 +357,29 @@ class ArmCore:
             "mode": ArmMode.FAULT if fault else self.mode,
             "waypoint": self.target,
             "fault": fault,
+            "at_waypoint": None if fault else self.at_waypoint(),
         }
+
+    def at_waypoint(self) -> str | None:
+        """The configured waypoint the arm is at (the nearest within ``arrive_tolerance_m``),
+        stopped and with nothing under way to move it; None when at none."""
+        reading = self.reading
+        if (
+            reading is None
+            or not self.connected
+            or reading.error is not None
+            or reading.moving
+            or self.mode in (ArmMode.WAYPOINT, ArmMode.FAULT)
+            or (self._sent is not None and self._sent != SetVelocity(ZERO, ZERO))
+        ):
+            return None
+        position = reading.pose.position
+        best: tuple[float, str] | None = None
+        for name, waypoint in self.waypoints.items():
+            distance = float(np.linalg.norm(position - np.array(waypoint.position_m)))
+            if distance <= self._tolerance_m and (best is None or distance < best[0]):
+                best = (distance, name)
+        return None if best is None else best[1]
 
     def faults(self) -> dict[FaultCode, FaultCondition]:
         found: dict[FaultCode, FaultCondition] = {}

@@ -4,7 +4,8 @@ In: approved Cartesian velocities (:data:`Topics.ARM_VELOCITY_APPROVED`, latest-
 newer twist supersedes an older one), approved waypoint goals
 (:data:`Topics.ARM_WAYPOINT_APPROVED`, a bounded queue) and the e-stop
 (:data:`Topics.ESTOP`, subscribed directly). Out: :class:`ArmState` every loop (50 Hz by
-default) and :class:`Fault` changes (active ones repeated every ``fault_repeat_s``).
+default; ``at_waypoint`` names the waypoint the arm is at, see the core) and :class:`Fault`
+changes (active ones repeated every ``fault_repeat_s``).
 
 The loop, each step: e-stops first; while disconnected, a connect attempt when its
 backoff has passed; a reading; then the commands; then the core's upkeep (deadline,
@@ -33,6 +34,7 @@ from bris.schemas.messages import EStop, Severity
 from bris.schemas.topics import Topics
 from bris.services.arm_driver.backend import IDENTITY_XYZW, ArmBackend, BackendError, Pose
 from bris.services.arm_driver.core import (
+    ARRIVE_TOLERANCE_M,
     DEFAULT_WAYPOINTS,
     Action,
     ArmCore,
@@ -76,7 +78,12 @@ class ArmDriverConfig(ActuatorConfig):
         default=0.2, gt=0.0, le=2.0, description="the controller zeroes a velocity this late"
     )
     command_deadline_s: float = Field(default=0.1, gt=0.0, le=2.0)
-    arrive_tolerance_m: float = Field(default=1e-3, gt=0.0, le=0.05)
+    arrive_tolerance_m: float = Field(
+        default=ARRIVE_TOLERANCE_M,
+        gt=0.0,
+        le=0.05,
+        description="at a waypoint: this close to it, stopped (arrival; ArmState.at_waypoint)",
+    )
     limits: ArmLimits = ArmLimits()
     waypoints: dict[str, Waypoint] = Field(default_factory=lambda: dict(DEFAULT_WAYPOINTS))
     sim: SimSettings = SimSettings()

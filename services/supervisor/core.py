@@ -10,8 +10,10 @@ The procedure (:data:`TRANSITIONS`)
     II) → fob_hold → railroading (ET tube over the FOB until its tip shows in the FOB
     view) → fob_withdrawal → arm_retraction → complete; aborted from any phase but the two
     terminal ones; a few steps back (e.g. fob_hold → navigation). A move happens on an
-    operator's :class:`PhaseRequest` when its guard holds (:meth:`SupervisorCore.guard`),
-    or on a condition: navigation → target_reached when a fresh Zone II assessment puts the
+    operator's :class:`PhaseRequest` when its guard holds (:meth:`SupervisorCore.guard`;
+    approach → fine_alignment and arm_retraction → complete need a fresh arm state at the
+    approach and the home waypoint, ``approach_waypoint`` / ``home_waypoint``), or on a
+    condition: navigation → target_reached when a fresh Zone II assessment puts the
     tip within tolerance of the target distance; target_reached / fob_hold / railroading →
     navigation on a fresh Zone III (the paper: any transient Zone III triggered a
     controlled withdrawal before tube advancement).
@@ -254,6 +256,7 @@ class StreamDeadlines(_Section):
     mpc_diagnostics_s: float = Field(default=0.1, gt=0.0, le=5.0)
     linear_state_s: float = Field(default=0.1, gt=0.0, le=5.0)
     tendon_state_s: float = Field(default=0.1, gt=0.0, le=5.0)
+    arm_state_s: float = Field(default=0.1, gt=0.0, le=5.0, description="5 periods at 50 Hz")
     max_stamp_age_s: float = Field(
         default=0.5, gt=0.0, le=10.0, description="sender's stamp vs our wall clock (skew too)"
     )
@@ -291,6 +294,14 @@ class SupervisorSettings(_Section):
     arm: ArmLimits = ArmLimits()
     axes: AxisLimits = AxisLimits()
     deadlines: StreamDeadlines = StreamDeadlines()
+    approach_waypoint: m.Name = Field(
+        default=m.APPROACH_WAYPOINT,
+        description="approach → fine_alignment needs the arm at this waypoint (arm driver's)",
+    )
+    home_waypoint: m.Name = Field(
+        default=m.HOME_WAYPOINT,
+        description="arm_retraction → complete needs the arm at this waypoint (arm driver's)",
+    )
     target_carina_distance_m: float = Field(default=0.02, gt=0.0, le=0.1)
     target_tolerance_m: float = Field(default=0.005, gt=0.0, le=0.05)
     auto_target_reached: bool = Field(default=True, description="navigation → target_reached")
@@ -331,6 +342,7 @@ class Stream(StrEnum):
     MPC_DIAGNOSTICS = "mpc_diagnostics"
     LINEAR_STATE = "linear_state"
     TENDON_STATE = "tendon_state"
+    ARM_STATE = "arm_state"
 
 
 class Request(StrEnum):
@@ -445,6 +457,7 @@ class SupervisorCore:
             ),
             Stream.LINEAR_STATE: StreamTracker("linear_state", _ns(dl.linear_state_s), age),
             Stream.TENDON_STATE: StreamTracker("tendon_state", _ns(dl.tendon_state_s), age),
+            Stream.ARM_STATE: StreamTracker("arm_state", _ns(dl.arm_state_s), age),
         }
         self.presence = Presence(frozenset(settings.expected_services))
         self.estop = EStopLatch()
@@ -455,6 +468,7 @@ class SupervisorCore:
         self.mpc: m.MpcDiagnostics | None = None
         self.linear: m.LinearAxesState | None = None
         self.tendon_state: m.TendonState | None = None
+        self.arm_state: m.ArmState | None = None
         self.stale_frames = 0  # assessments of a repeated or old camera frame, ignored
         self.held_torque_nm: np.ndarray = np.zeros(m.TENDON_COUNT)
         ax = settings.axes
@@ -659,6 +673,10 @@ class SupervisorCore:
         if self.on_stream(Stream.TENDON_STATE, msg.header, now):
             self.tendon_state = msg
 
+    def on_arm_state(self, msg: m.ArmState, now: Now) -> None:
+        if self.on_stream(Stream.ARM_STATE, msg.header, now):
+            self.arm_state = msg
+
     # ------------------------------------------------------------------ the procedure
     def guard(self, target: m.Phase, now: Now) -> str | None:
         """Why ``target`` may not be entered now (None: it may)."""
@@ -683,7 +701,39 @@ class SupervisorCore:
             return f"{target.value} needs a fresh confident Zone II assessment"
         if target is P.RAILROADING and not self.fob_held(now):
             return "railroading needs the FOB held (insertion axis fresh and still)"
+        waypoint = self._waypoint_before(target)
+        if waypoint is not None:
+            where = self._arm_not_at(waypoint, now)
+            if where is not None:
+                return f"{target.value} needs the arm at waypoint {waypoint!r} ({where})"
         return None
+
+    def _waypoint_before(self, target: m.Phase) -> str | None:
+        """The waypoint the arm must be at before ``target`` from this phase (None: any)."""
+        s = self.settings
+        if self.phase is P.APPROACH and target is P.FINE_ALIGNMENT:
+            return s.approach_waypoint
+        if self.phase is P.ARM_RETRACTION and target is P.COMPLETE:
+            return s.home_waypoint
+        return None
+
+    def _arm_not_at(self, waypoint: str, now: Now) -> str | None:
+        """Why the arm is not known to be at ``waypoint`` now (None: it is, fresh)."""
+        arm = self.arm_state
+        if arm is None:
+            return "no arm state"
+        if not self.fresh(Stream.ARM_STATE, now):
+            return "arm state stale"
+        if arm.at_waypoint == waypoint:
+            return None
+        at = "none" if arm.at_waypoint is None else repr(arm.at_waypoint)
+        if arm.waypoint is not None:
+            doing = f", moving to {arm.waypoint!r}"
+        else:
+            doing = "" if arm.mode is m.ArmMode.IDLE else f", mode {arm.mode.value}"
+        if arm.fault is not None:
+            doing += f", fault: {arm.fault}"
+        return f"it is at {at}{doing}"
 
     def _target_held(self, now: Now) -> bool:
         since = self._at_target_since_ns

@@ -1,9 +1,10 @@
 """The ``supervisor`` service: every request in, approvals, decisions, phase, safety out.
 
 Callbacks only hand over: requests and e-stops go into bounded inboxes with their receive
-times and wake the loop; the streams the gate reads (backbone, assessment, MPC
-diagnostics, axis state) into latest-only slots; liveliness changes into a queue. The
-loop (``loop_hz``) does the work in :class:`~bris.services.supervisor.core.SupervisorCore`:
+times and wake the loop; the streams the gate and the guards read (backbone, assessment,
+MPC diagnostics, axis, tendon and arm state) into latest-only slots; liveliness changes
+into a queue. The loop (``loop_hz``) does the work in
+:class:`~bris.services.supervisor.core.SupervisorCore`:
 
 1. liveliness, e-stops (every one, in order), the streams' newest samples, phase requests;
 2. every queued request → a :class:`CommandDecision` on ``cmd/decision`` and, approved or
@@ -135,6 +136,7 @@ class SupervisorNode:
         self._mpc = bus.latest(Topics.MPC_DIAGNOSTICS)
         self._linear = bus.latest(Topics.LINEAR_STATE)
         self._tendon_state = bus.latest(Topics.TENDON_STATE)
+        self._arm_state = bus.latest(Topics.ARM_STATE)
         self._approved: dict[Request, Publisher[Any]] = {
             r: bus.publisher(t) for r, t in APPROVED_TOPIC.items()
         }
@@ -256,6 +258,8 @@ class SupervisorNode:
             core.on_linear_state(linear, self._received(self._linear, now))
         if (tendon := self._tendon_state.take()) is not None:
             core.on_tendon_state(tendon, self._received(self._tendon_state, now))
+        if (arm := self._arm_state.take()) is not None:
+            core.on_arm_state(arm, self._received(self._arm_state, now))
 
     @staticmethod
     def _received(reader: LatestReader[Any], now: Now) -> Now:

@@ -48,7 +48,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from bris.schemas.messages import TENDON_COUNT, Phase
+from bris.schemas.messages import APPROACH_WAYPOINT, HOME_WAYPOINT, TENDON_COUNT, Phase
 from bris.shared.safety import TENDON_MAX_TORQUE_NM
 
 Vec3 = tuple[float, float, float]
@@ -114,7 +114,7 @@ class Mapping(BaseModel):
     retract_button: int | None = Field(default=0, ge=0, lt=32)
     retract_speed_m_s: float = Field(default=0.005, gt=0.0, le=0.05)
     waypoint_buttons: dict[int, str] = Field(
-        default_factory=lambda: {1: "home", 2: "approach"},
+        default_factory=lambda: {1: HOME_WAYPOINT, 2: APPROACH_WAYPOINT},
         description="button → waypoint name (the arm driver's)",
     )
     mode_button: int | None = Field(default=None, ge=0, lt=32)

@@ -10,7 +10,9 @@ The stack, started once for the module on the launcher's Zenoh:
 - stand-ins for ``mpc`` and ``perception`` (:mod:`bris.services.supervisor.standin`; the
   real services are not registered yet): separate processes that this test kills;
 - from this process, on their own buses and source names: the shape sensor (backbone at
-  50 Hz), ``teleop`` (liveliness and requests) and the ``console`` (phases, e-stop).
+  50 Hz), the arm driver's state (50 Hz, the arm stopped at the approach waypoint, as
+  approach → fine_alignment needs), ``teleop`` (liveliness and requests) and the
+  ``console`` (phases, e-stop).
 
 Tests run in file order on the one stack and leave it as they found it (armed, idle).
 """
@@ -58,6 +60,7 @@ DEADLINES = {
     "mpc_diagnostics_s": 0.25,
     "linear_state_s": 0.25,
     "tendon_state_s": 0.3,
+    "arm_state_s": 0.25,
     "request_max_age_s": 0.5,
 }
 #: Every reaction must come within this (generous; the figures printed are the real ones).
@@ -66,6 +69,14 @@ TORQUE = 0.05  # the mpc stand-in's answer to our backbone (its tip x coordinate
 PERCEPTION_NAV = ["zone=I", "cue=advance", "carina_distance_m=0.06"]
 PERCEPTION_TARGET = ["zone=II", "cue=maintain", "carina_distance_m=0.02"]
 LATENCIES: dict[str, float] = {}
+#: The arm driver's state as it reads stopped at the approach waypoint.
+ARM_AT_APPROACH = {
+    "position_m": np.array([0.50, 0.0, 0.25]),
+    "orientation_xyzw": np.array([0.0, 0.0, 0.0, 1.0]),
+    "linear_velocity_m_s": np.zeros(3),
+    "mode": m.ArmMode.IDLE,
+    "at_waypoint": m.APPROACH_WAYPOINT,
+}
 
 
 def record_latency(name: str, seconds: float) -> None:
@@ -275,7 +286,8 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
             Topics.TENDON_APPROVED,
         ):
             seen.on(launcher.bus, topic)
-        buses = {r: launcher.role_bus(r) for r in ("shape-sensing", "teleop", "console")}
+        roles = ("shape-sensing", "arm-driver", "teleop", "console")
+        buses = {r: launcher.role_bus(r) for r in roles}
         buses["teleop"].declare_alive("teleop")
         launcher.start("recorder", [f"output_dir={json.dumps(str(out_dir))}"])
         launcher.start(
@@ -302,6 +314,7 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
         )
         backbone.play()
         s = Stack(launcher, out_dir, dxl, board, seen, buses, backbone)
+        s.pump("arm-driver", Topics.ARM_STATE, lambda: ARM_AT_APPROACH).play()
 
         def guard() -> None:
             for name in ("tendon-driver", "linear-driver", "supervisor", "recorder"):

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from bris.schemas.base import Header
-from bris.schemas.messages import ArmMode, ArmVelocityCommand, ArmWaypointGoal
+from bris.schemas.messages import ArmMode, ArmState, ArmVelocityCommand, ArmWaypointGoal
 from bris.services.arm_driver.backend import ArmReading, ControllerError, Pose
 from bris.services.arm_driver.core import (
     ArmCore,
@@ -154,6 +154,61 @@ def test_waypoint_arrival_and_no_deadline_while_moving() -> None:
     core.tick(reading((0.45, 0.0, 0.3995), moving=False), 6_000 * MS)
     assert core.mode is ArmMode.IDLE
     assert core.state_fields()["waypoint"] is None
+
+
+def test_at_waypoint_is_set_on_arrival_and_cleared_when_the_arm_moves_away() -> None:
+    two = {**WAYPOINTS, "approach": Waypoint(position_m=(0.50, 0.0, 0.25))}
+    core = ArmCore(LIMITS, two, command_deadline_s=0.1, arrive_tolerance_m=0.002)
+    core.link_up()
+    core.tick(reading(CENTRE), 0)
+    assert core.state_fields()["at_waypoint"] is None  # between the two
+    core.waypoint(goal("home"))
+    core.tick(reading((0.45, 0.0, 0.35), moving=True), 10 * MS)
+    assert core.state_fields()["at_waypoint"] is None  # on its way
+    core.tick(reading((0.45, 0.0, 0.399), moving=True), 20 * MS)
+    assert core.state_fields()["at_waypoint"] is None  # there, but not stopped yet
+    core.tick(reading((0.45, 0.0, 0.3985)), 30 * MS)  # 1.5 mm off, stopped: arrived
+    fields = core.state_fields()
+    assert fields["at_waypoint"] == "home" and fields["waypoint"] is None
+    assert ArmState(header=header(), **fields).at_waypoint == "home"  # a valid message
+    # teleop's zero velocities while the stick rests keep it there
+    core.velocity(velocity((0.0, 0.0, 0.0)), 40 * MS)
+    core.tick(reading((0.45, 0.0, 0.3985)), 50 * MS)
+    assert core.state_fields()["at_waypoint"] == "home"
+    # a twist sent: cleared at once, before the reading shows the arm moving
+    core.velocity(velocity((0.01, 0.0, 0.0)), 60 * MS)
+    assert core.state_fields()["at_waypoint"] is None
+    core.tick(reading((0.4505, 0.0, 0.3985), moving=True), 70 * MS)
+    assert core.state_fields()["at_waypoint"] is None
+    # the deadline stops it beyond the tolerance: at none
+    core.tick(reading((0.46, 0.0, 0.3985)), 300 * MS)
+    assert core.mode is ArmMode.IDLE
+    assert core.state_fields()["at_waypoint"] is None
+    # a move to the other waypoint: not "home" while it starts, "approach" once there
+    core.tick(reading((0.45, 0.0, 0.40)), 310 * MS)
+    assert core.state_fields()["at_waypoint"] == "home"
+    core.waypoint(goal("approach"))
+    assert core.state_fields()["at_waypoint"] is None  # the move is under way
+    core.tick(reading((0.50, 0.0, 0.25)), 400 * MS)
+    assert core.state_fields()["at_waypoint"] == "approach"
+    # a controller error or a lost link: at none
+    core.tick(reading((0.50, 0.0, 0.25), error=ControllerError(1, "x")), 410 * MS)
+    assert core.state_fields()["at_waypoint"] is None
+    core.tick(reading((0.50, 0.0, 0.25)), 420 * MS)
+    assert core.state_fields()["at_waypoint"] == "approach"
+    core.link_down()
+    assert core.state_fields()["at_waypoint"] is None
+
+
+def test_at_waypoint_uses_the_configured_tolerance_and_needs_the_arm_stopped() -> None:
+    core = ArmCore(LIMITS, WAYPOINTS, command_deadline_s=0.1, arrive_tolerance_m=0.002)
+    core.link_up()
+    core.tick(reading((0.45, 0.0, 0.4025)), 0)
+    assert core.state_fields()["at_waypoint"] is None  # 2.5 mm off
+    core.tick(reading((0.45, 0.0, 0.4015)), 10 * MS)
+    assert core.state_fields()["at_waypoint"] == "home"
+    core.tick(reading((0.45, 0.0, 0.4015), moving=True), 20 * MS)  # pushed, say: not stopped
+    assert core.mode is ArmMode.IDLE and core.state_fields()["at_waypoint"] is None
 
 
 def test_estop_stops_latches_and_resets_without_moving() -> None:

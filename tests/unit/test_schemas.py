@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import jsonschema
+import msgpack
 import numpy as np
 import pydantic
 import pytest
@@ -30,6 +31,7 @@ from bris.schemas.topics import (
     liveliness_pattern,
     service_from_liveliness_key,
 )
+from bris.shared import codec
 from tests import bus_samples as samples
 
 MESSAGE_TYPES = registry.message_types()
@@ -295,6 +297,15 @@ def test_arm_orientation_is_a_unit_quaternion(quaternion: list[float], ok: bool)
         m.ArmState.model_validate(data)
     else:
         _rejects(m.ArmState, data)
+
+
+def test_an_arm_state_recorded_before_at_waypoint_still_decodes() -> None:
+    sample = samples.example(m.ArmState).model_copy(update={"at_waypoint": "face"})
+    fields = codec.unpack(codec.encode(sample))
+    assert fields.pop("at_waypoint") == "face"
+    old = msgpack.packb(fields, use_bin_type=True)  # the wire form without the field
+    decoded = codec.decode(m.ArmState, old)
+    assert decoded.at_waypoint is None and decoded.waypoint == sample.waypoint
 
 
 @pytest.mark.parametrize(

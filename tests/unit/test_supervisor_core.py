@@ -136,6 +136,29 @@ class Rig:
             now,
         )
 
+    def arm_state(
+        self,
+        at: str | None,
+        *,
+        moving_to: str | None = None,
+        mode: m.ArmMode = m.ArmMode.IDLE,
+        age_ms: float = 0.0,
+    ) -> None:
+        """One arm state: at a waypoint (or none), maybe moving to one; stamped age_ms ago."""
+        h = self.header("arm-driver", "arm")
+        self.core.on_arm_state(
+            m.ArmState(
+                header=h.model_copy(update={"stamp_ns": h.stamp_ns - round(age_ms * MS)}),
+                position_m=np.array([0.5, 0.0, 0.25]),
+                orientation_xyzw=np.array([0.0, 0.0, 0.0, 1.0]),
+                linear_velocity_m_s=np.zeros(3),
+                mode=mode,
+                waypoint=moving_to,
+                at_waypoint=at,
+            ),
+            self.now,
+        )
+
     def ready(self, phase: m.Phase = P.NAVIGATION, **feed: Any) -> None:
         self.arm()
         self.feed(**feed)
@@ -215,7 +238,9 @@ def test_the_whole_procedure_in_order() -> None:
     rig.arm()
     rig.feed(distance_m=0.06)
     steps = [P.APPROACH, P.FINE_ALIGNMENT, P.NAVIGATION]
-    for target in steps:
+    assert rig.phase_request(P.APPROACH)
+    rig.arm_state("approach")
+    for target in steps[1:]:
         assert rig.phase_request(target), target
     changes, _ = rig.core.step(rig.now)  # the requested ones are reported too
     assert [c.phase for c in changes] == steps
@@ -235,8 +260,10 @@ def test_the_whole_procedure_in_order() -> None:
     changes, _ = rig.core.step(rig.now)
     assert [c.phase for c in changes] == [P.TARGET_REACHED]
     assert "mm to the carina" in changes[0].reason
-    for target in (P.FOB_HOLD, P.RAILROADING, P.FOB_WITHDRAWAL, P.ARM_RETRACTION, P.COMPLETE):
+    for target in (P.FOB_HOLD, P.RAILROADING, P.FOB_WITHDRAWAL, P.ARM_RETRACTION):
         assert rig.phase_request(target), target
+    rig.arm_state("home")
+    assert rig.phase_request(P.COMPLETE)
     assert rig.core.phase is P.COMPLETE
     assert allowed_next(P.COMPLETE) == (P.IDLE,)
 
@@ -293,6 +320,92 @@ def test_guards_refuse_transitions(
     assert reason is not None and why in reason
     assert not rig.phase_request(target)
     assert rig.core.phase is phase
+
+
+#: (from, to, the waypoint the arm must be at): the two transitions with an arm guard.
+ARM_GUARDED = [(P.APPROACH, P.FINE_ALIGNMENT, "approach"), (P.ARM_RETRACTION, P.COMPLETE, "home")]
+
+
+@pytest.mark.parametrize(("phase", "target", "waypoint"), ARM_GUARDED)
+@pytest.mark.parametrize(
+    ("arm", "why"),
+    [
+        (None, "(no arm state)"),
+        ({"at": None, "moving_to": "WP", "mode": m.ArmMode.WAYPOINT}, "at none, moving to 'WP'"),
+        ({"at": None, "mode": m.ArmMode.VELOCITY}, "at none, mode velocity"),  # stopped near
+        ({"at": "OTHER"}, "it is at 'OTHER'"),  # stopped at the other waypoint
+        ({"at": "WP", "age_ms": 1000.0}, "(no arm state)"),  # stamped long ago: not taken
+    ],
+)
+def test_arm_guard_refuses_unless_the_arm_is_at_the_waypoint(
+    phase: m.Phase, target: m.Phase, waypoint: str, arm: dict[str, Any] | None, why: str
+) -> None:
+    other = {"approach": "home", "home": "approach"}[waypoint]
+    rig = Rig()
+    rig.ready(phase)
+    if arm is not None:
+        named = {"WP": waypoint, "OTHER": other}
+        fields = {k: named.get(v, v) if isinstance(v, str) else v for k, v in arm.items()}
+        rig.arm_state(**fields)
+    why = why.replace("WP", waypoint).replace("OTHER", other)
+    reason = rig.core.guard(target, rig.now)
+    assert reason is not None
+    assert reason.startswith(f"{target.value} needs the arm at waypoint {waypoint!r}")
+    assert why in reason
+    assert not rig.phase_request(target)
+    assert rig.core.phase is phase
+    rig.advance(20)
+    rig.arm_state(waypoint)  # arrived: stopped there, nothing under way
+    assert rig.core.guard(target, rig.now) is None
+    assert rig.phase_request(target)
+    assert rig.core.phase is target
+
+
+@pytest.mark.parametrize(("phase", "target", "waypoint"), ARM_GUARDED)
+def test_arm_guard_needs_a_fresh_arm_state(phase: m.Phase, target: m.Phase, waypoint: str) -> None:
+    rig = Rig()
+    rig.ready(phase)
+    rig.arm_state(waypoint)
+    deadline_ms = rig.core.settings.deadlines.arm_state_s * 1000
+    rig.advance(deadline_ms)  # exactly at the deadline: still fresh
+    assert rig.core.guard(target, rig.now) is None
+    rig.advance(1)
+    reason = rig.core.guard(target, rig.now)
+    assert reason is not None and "(arm state stale)" in reason
+    assert not rig.phase_request(target)
+    rig.arm_state(waypoint)
+    assert rig.phase_request(target)
+
+
+def test_arm_guard_follows_the_newest_arm_state_and_the_configured_names() -> None:
+    rig = Rig(SupervisorSettings(approach_waypoint="mouthpiece"))
+    rig.ready(P.APPROACH)
+    rig.arm_state("approach")  # the default's name: not the one configured
+    reason = rig.core.guard(P.FINE_ALIGNMENT, rig.now)
+    assert reason == "fine_alignment needs the arm at waypoint 'mouthpiece' (it is at 'approach')"
+    rig.advance(20)
+    rig.arm_state("mouthpiece")
+    assert rig.core.guard(P.FINE_ALIGNMENT, rig.now) is None
+    rig.advance(20)
+    rig.arm_state(None, mode=m.ArmMode.VELOCITY)  # moved off again: the newest state counts
+    assert not rig.phase_request(P.FINE_ALIGNMENT)
+
+
+def test_arm_guard_is_only_on_its_two_transitions() -> None:
+    """No arm state at all: every other move forward still goes (its own guards hold)."""
+    rig = Rig()
+    rig.ready(P.IDLE, distance_m=0.021)
+    assert rig.phase_request(P.APPROACH)
+    for phase, target in [
+        (P.FINE_ALIGNMENT, P.NAVIGATION),
+        (P.FINE_ALIGNMENT, P.APPROACH),
+        (P.FOB_WITHDRAWAL, P.ARM_RETRACTION),
+        (P.COMPLETE, P.IDLE),
+        (P.APPROACH, P.ABORTED),
+        (P.ARM_RETRACTION, P.ABORTED),
+    ]:
+        rig.core.phase = phase
+        assert rig.core.guard(target, rig.now) is None, (phase, target)
 
 
 def test_only_abort_while_not_armed_or_estopped() -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 
 import numpy as np
 
@@ -19,17 +20,29 @@ class NeverWait(threading.Event):
         raise AssertionError("a lockstep node waited on real time")
 
 
-def test_lockstep_ticks_gate_requests_without_waiting_on_real_time() -> None:
+def _memory_buses() -> tuple[ManualClock, Callable[[str], Bus]]:
+    """A manual clock and a factory of buses on one in-memory network."""
     clock = ManualClock()
     network = MemoryNetwork(clock)
 
     def bus(source: str) -> Bus:
         return Bus(MemoryTransport(network), rig="rig1", source=source, clock=clock)
 
+    return clock, bus
+
+
+def _baseline_supervisor(
+    bus: Callable[[str], Bus], clock: ManualClock
+) -> ServiceHost[SupervisorConfig]:
     config = SupervisorConfig.model_validate(
         {"policy": {"expected_services": ["teleop"], "steering": "baseline"}}
     )
-    host = ServiceHost(DEFINITION, config, bus("supervisor"), clock)
+    return ServiceHost(DEFINITION, config, bus("supervisor"), clock)
+
+
+def test_lockstep_ticks_gate_requests_without_waiting_on_real_time() -> None:
+    clock, bus = _memory_buses()
+    host = _baseline_supervisor(bus, clock)
     teleop, observer = bus("teleop"), bus("observer")
     approved = observer.queue(Topics.ARM_VELOCITY_APPROVED, maxlen=10)
     decisions = observer.queue(Topics.DECISION, maxlen=10)
@@ -60,4 +73,36 @@ def test_lockstep_ticks_gate_requests_without_waiting_on_real_time() -> None:
     clock.advance(0.02)
     host.tick()
     assert decisions.pop() is not None
+    host.close()
+
+
+def test_the_arm_state_on_the_bus_reaches_the_arm_guard() -> None:
+    clock, bus = _memory_buses()
+    host = _baseline_supervisor(bus, clock)
+    console, arm, observer = bus("console"), bus("arm-driver"), bus("observer")
+    bus("teleop").declare_alive("teleop")
+    decisions = observer.queue(Topics.DECISION, maxlen=10)
+    phase_request = console.publisher(Topics.PHASE_REQUEST)
+    arm_state = arm.publisher(Topics.ARM_STATE)
+
+    def ask(target: m.Phase) -> m.CommandDecision:
+        phase_request.send(target=target, operator="a")
+        clock.advance(0.02)
+        host.tick()
+        found = [d for d in decisions.drain() if d.request_key.endswith("phase/request")]
+        assert len(found) == 1
+        return found[0]
+
+    host.tick()
+    assert ask(m.Phase.APPROACH).verdict is m.Verdict.APPROVED
+    refused = ask(m.Phase.FINE_ALIGNMENT)
+    assert refused.verdict is m.Verdict.REFUSED and "no arm state" in refused.reason
+    arm_state.send(
+        position_m=np.array([0.5, 0.0, 0.25]),
+        orientation_xyzw=np.array([0.0, 0.0, 0.0, 1.0]),
+        linear_velocity_m_s=np.zeros(3),
+        mode=m.ArmMode.IDLE,
+        at_waypoint="approach",
+    )
+    assert ask(m.Phase.FINE_ALIGNMENT).verdict is m.Verdict.APPROVED
     host.close()
