@@ -13,6 +13,7 @@ import zenoh
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from bris.shared.bus.transport import (
+    QOS_BY_KIND,
     Closeable,
     LivelinessCallback,
     Priority,
@@ -30,6 +31,15 @@ _PRIORITY = {
     Priority.DATA: zenoh.Priority.DATA,
     Priority.BACKGROUND: zenoh.Priority.BACKGROUND,
 }
+
+
+#: The priorities that carry DROP streams, whose queues ``drop_queue_batches`` sizes (a
+#: Priority's value is its name in Zenoh's config).
+DROP_PRIORITIES = tuple(
+    sorted({q.priority.value for q in QOS_BY_KIND.values() if not q.block_when_congested})
+)
+#: The deepest transmit queue Zenoh 1.x takes (more, and the link's transport panics).
+MAX_QUEUE_BATCHES = 16
 
 
 #: A session's values for the fields below when neither its settings nor its config_file
@@ -65,14 +75,26 @@ class ZenohSettings(BaseModel):
         default=None, description="None: the config_file's, else off"
     )
     drop_wait_us: int | None = Field(
-        default=10_000,
+        default=50_000,
         ge=0,
         le=1_000_000,
         description=(
             "how long a DROP-congested sample waits for queue space before it is dropped; "
             "Zenoh's 1 ms default loses samples whenever a loaded host is late to schedule "
-            "the transmit task, which the recorder's zero-loss goal cannot afford "
+            "the transmit task, which the recorder's zero-loss goal cannot afford; the "
+            "wait only starts once drop_queue_batches are full "
             "(None: the config_file's, else Zenoh's)"
+        ),
+    )
+    drop_queue_batches: int | None = Field(
+        default=MAX_QUEUE_BATCHES,
+        ge=1,
+        le=MAX_QUEUE_BATCHES,
+        description=(
+            "batches each link's transmit queue holds for the priorities of DROP streams "
+            "(DROP_PRIORITIES); an express sample takes a batch of its own, so "
+            "Zenoh's 2 hold two samples and a transmit task a loaded host schedules late "
+            "loses the rest (None: the config_file's, else Zenoh's)"
         ),
     )
     config_file: Path | None = Field(
@@ -125,6 +147,12 @@ def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
             "transport/link/tx/queue/congestion_control/drop/wait_before_drop",
             json.dumps(settings.drop_wait_us),
         )
+    if settings.drop_queue_batches is not None:
+        for priority in DROP_PRIORITIES:
+            config.insert_json5(
+                f"transport/link/tx/queue/size/{priority}",
+                json.dumps(settings.drop_queue_batches),
+            )
     return config
 
 

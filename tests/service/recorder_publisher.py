@@ -5,13 +5,8 @@ messages on each of several topics through the typed bus, once every publisher h
 matching subscriber, and writes what it sent (key and the exact payload bytes, base64) as
 JSON lines to FILE, which appears only once it is complete.
 
-Zenoh's transmit queues hold 2 batches per priority by default, and an express sensor
-sample is a batch of its own; a DROP publisher that finds them full waits
-``ZenohSettings.drop_wait_us`` and then drops. On a busy 2-core machine the transmit thread
-can be off the CPU for longer than that, and samples are lost at the publisher before the
-recorder could ever see them (``bris bench recorder`` measured it with Zenoh's 1 ms
-default). These tests are about the recorder's fidelity, so their publishers also get
-deeper queues: :func:`deep_queue_settings`.
+Its publishers are the services' (``ZenohSettings``' deep transmit queues for the DROP
+streams included), so the test sees the recorder behind what the services would send.
 """
 
 from __future__ import annotations
@@ -29,25 +24,6 @@ from bris.shared.bench.recorder_load import example_fields, jpeg_frame
 from bris.shared.bus import Bus, ZenohSettings, ZenohTransport
 
 SOURCE = "recorder-test-pub"
-#: Transmit queue depth (batches) per priority for the test publishers.
-DEEP_QUEUES = {
-    "control": 2,
-    "real_time": 2,
-    "interactive_high": 2,
-    "interactive_low": 2,
-    "data_high": 16,
-    "data": 16,
-    "data_low": 16,
-    "background": 16,
-}
-
-
-def deep_queue_settings(directory: Path, connect: str) -> ZenohSettings:
-    config = directory / "deep-queues.json5"
-    config.write_text(json.dumps({"transport": {"link": {"tx": {"queue": {"size": DEEP_QUEUES}}}}}))
-    return ZenohSettings(connect=(connect,), config_file=config)
-
-
 #: Several kinds, so several QoS presets: sensor, image, command, safety, diagnostic.
 TOPICS = (
     Topics.BACKBONE,
@@ -69,7 +45,7 @@ def main() -> int:
     parser.add_argument("--hz", type=float, default=200.0, help="rounds per second")
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args()
-    settings = deep_queue_settings(args.out.parent, args.connect)
+    settings = ZenohSettings(connect=(args.connect,))
 
     jpeg = jpeg_frame(320, 240)
     bus = Bus(ZenohTransport(settings), rig=args.rig, source=SOURCE)

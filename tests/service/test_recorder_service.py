@@ -25,10 +25,9 @@ from bris.schemas.topics import Topics
 from bris.services.recorder.core import Recorder, RecorderSettings, read_header
 from bris.services.recorder.tools import Entry, RecordingReader, verify_report
 from bris.shared import codec
-from bris.shared.bus import Bus, LatestReader, RawSample, ZenohTransport
+from bris.shared.bus import Bus, LatestReader, RawSample, ZenohSettings, ZenohTransport
 from bris.shared.launch import Launcher
 from tests.service.recorder_publisher import SOURCE as PUBLISHER_SOURCE
-from tests.service.recorder_publisher import deep_queue_settings
 
 pytestmark = pytest.mark.service
 
@@ -39,9 +38,8 @@ POINTS = np.linspace(0.0, 0.1, m.BACKBONE_POINTS * 3).reshape(m.BACKBONE_POINTS,
 
 @pytest.fixture
 def sender(launcher: Launcher, tmp_path: Path) -> Iterator[Bus]:
-    """This test process on the launcher's Zenoh, with deep transmit queues (see
-    :mod:`tests.service.recorder_publisher`: the recorder is under test, not Zenoh's drops)."""
-    settings = deep_queue_settings(tmp_path, launcher.endpoint)
+    """This test process on the launcher's Zenoh, with the services' settings."""
+    settings = ZenohSettings(connect=(launcher.endpoint,))
     bus = Bus(ZenohTransport(settings), rig=launcher.rig, source="test-sender")
     yield bus
     bus.close()

@@ -14,7 +14,13 @@ from typing import Any
 import pytest
 import zenoh
 
-from bris.shared.bus.zenoh_transport import EMBEDDED_DEFAULTS, ZenohSettings, zenoh_config
+from bris.shared.bus.transport import QOS_BY_KIND
+from bris.shared.bus.zenoh_transport import (
+    EMBEDDED_DEFAULTS,
+    MAX_QUEUE_BATCHES,
+    ZenohSettings,
+    zenoh_config,
+)
 from bris.shared.config import ServiceConfig, load_config
 
 DEPLOY = Path(__file__).resolve().parents[2] / "deploy" / "zenoh"
@@ -40,8 +46,37 @@ def test_without_a_file_the_embedded_loopback_peer() -> None:
     assert _get(config, "listen/endpoints") == ["tcp/127.0.0.1:0"]
     assert _get(config, "scouting/multicast/enabled") is False
     assert _get(config, "transport/link/tx/queue/congestion_control/drop/wait_before_drop") == (
-        10_000
+        50_000
     )
+
+
+def test_drop_streams_get_deep_transmit_queues_and_commands_keep_zenohs() -> None:
+    """An express sample is a batch of its own: Zenoh's 2 batches hold two samples, and a
+    transmit task a loaded host schedules late drops the rest (bris bench recorder)."""
+    config = zenoh_config(ZenohSettings())
+    sizes = _get(config, "transport/link/tx/queue/size")
+    pristine = _get(zenoh.Config(), "transport/link/tx/queue/size")
+    drop = {q.priority.value for q in QOS_BY_KIND.values() if not q.block_when_congested}
+    assert drop == {"data_high", "data", "background"}
+    for priority, batches in sizes.items():
+        want = MAX_QUEUE_BATCHES if priority in drop else pristine[priority]
+        assert batches == want, priority
+    assert (
+        _get(zenoh_config(ZenohSettings(drop_queue_batches=4)), "transport/link/tx/queue/size")[
+            "data_high"
+        ]
+        == 4
+    )
+    with pytest.raises(ValueError):
+        ZenohSettings(drop_queue_batches=MAX_QUEUE_BATCHES + 1)  # a transport panic in Zenoh
+
+
+def test_a_file_sets_the_queues_when_the_field_is_unset(tmp_path: Path) -> None:
+    path = _write(
+        tmp_path / "q.json5", {"transport": {"link": {"tx": {"queue": {"size": {"data": 3}}}}}}
+    )
+    config = zenoh_config(ZenohSettings(config_file=path, drop_queue_batches=None))
+    assert _get(config, "transport/link/tx/queue/size/data") == 3
 
 
 def test_without_a_file_given_fields_win() -> None:
