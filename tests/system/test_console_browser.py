@@ -87,6 +87,9 @@ class FakeStack:
     requests: list[m.PhaseRequest] = field(default_factory=list)
 
     def start(self) -> None:
+        """Start publishing (once: a second call is a no-op, so a test may rely on it alone)."""
+        if getattr(self, "_thread", None) is not None:
+            return
         bus = self.launcher.bus
         self._assessment = bus.publisher(Topics.ASSESSMENT)
         self._overlay = bus.publisher(Topics.OVERLAY)
@@ -337,6 +340,7 @@ def test_bad_and_stopped_streams_show_as_such(live: Live) -> None:
 def test_estop_stops_the_arm_and_operator_actions_need_a_login(live: Live) -> None:
     page = live.page
     bus = live.launcher.bus
+    live.stack.start()  # the fake supervisor's safety state (run alone, no test before did)
     velocity = bus.publisher(Topics.ARM_VELOCITY_APPROVED)
     wait_until(velocity.has_subscribers, "the arm driver's velocity subscription")
     wait_attr(page, "#estop-state", "data-state", "idle")
