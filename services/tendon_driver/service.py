@@ -16,7 +16,8 @@ Each loop iteration (``loop_hz``, at least 100 Hz):
    deadline, the bus, a fired watchdog);
 6. until shortly before the next iteration, a new approved command or an e-stop is written
    the moment it arrives (one Sync Write; ``write_on_arrival``), so command-to-servo
-   latency does not wait for the next cycle.
+   latency does not wait for the next cycle; one that arrives during the cycle's reads goes
+   out between two of their packets.
 
 An e-stop does not wait for the cycle either: while the loop is inside a bus exchange (a
 Sync Read, its retries, the start-up after a reconnect) the e-stop's Goal Current 0 and
@@ -206,6 +207,10 @@ class Inbox(Generic[M]):
             self._items.append((self._clock.monotonic_ns(), message))
         self._wake.set()
 
+    def pending(self) -> bool:
+        with self._lock:
+            return bool(self._items)
+
     def drain(self) -> list[tuple[int, M]]:
         with self._lock:
             items = list(self._items)
@@ -326,8 +331,12 @@ class TendonDriverNode:
 
     def _between_packets(self) -> None:
         """Runs before each packet the I/O sends (and after a receive wait an e-stop cut
-        short): an engaged e-stop goes to the servos now, not after the exchange."""
+        short): an engaged e-stop goes to the servos now, not after the exchange; inside a
+        cycle, so does a new approved command (``write_on_arrival``) that came in during its
+        reads, instead of waiting for the cycle's end."""
         if not self._urgent.is_set():
+            if self._in_cycle and self.config.write_on_arrival and self._commands.pending():
+                self._write_arrived_command()
             return
         self._urgent.clear()
         self._take_estops()
@@ -340,6 +349,15 @@ class TendonDriverNode:
         log.warning("e-stop during a bus exchange: goal 0 and torque off written at once")
         if self._in_cycle:
             raise PreemptedError  # the rest of this cycle was decided before the e-stop
+
+    def _write_arrived_command(self) -> None:
+        """A command that arrived mid-cycle: one Sync Write of its goals between two packets
+        (torque changes stay in the cycle)."""
+        for recv_ns, command in self._commands.drain():
+            self._gate.command(command.torque_nm.tolist(), recv_ns)
+        decision = self._gate.decide(self._clock.monotonic_ns(), self._readings)
+        self._decision = decision
+        self._io.write_goals(decision.goal_units)
 
     def _take_estops(self) -> None:
         for _, estop in self._estops.drain():

@@ -13,12 +13,14 @@ condition with a deadline.
 
 from __future__ import annotations
 
+import collections
 import threading
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -29,6 +31,7 @@ from bris.services.sim.wire.dynamixel_bus import xm430_bus
 from bris.services.sim.wire.pty_device import PtyDevice
 from bris.services.sim.wire.xm430 import HardwareError
 from bris.services.tendon_driver.core import WATCHDOG_TRIPPED
+from bris.services.tendon_driver.dynamixel_io import PRESENT_BLOCK, STATUS_BLOCK, Address
 from bris.services.tendon_driver.service import NAME, TendonDriverConfig
 from bris.shared.bench.drivers import RegisterWatch
 from bris.shared.launch import Launcher
@@ -56,6 +59,23 @@ def wait_until(condition: Callable[[], object], what: str, timeout_s: float = 5.
     _wait_until(condition, what, timeout_s, poll_s=0.01)
 
 
+SYNC_READ, SYNC_WRITE = 0x82, 0x83
+HEADER = b"\xff\xff\xfd\x00"
+
+
+def sync_packets(data: bytes) -> list[tuple[int, int]]:
+    """(instruction, start address) of each Protocol 2.0 Sync Read / Write packet in
+    ``data`` (the SDK writes a packet in one go)."""
+    found = []
+    at = data.find(HEADER)
+    while at >= 0 and at + 10 <= len(data):
+        instruction = data[at + 7]
+        if instruction in (SYNC_READ, SYNC_WRITE):
+            found.append((instruction, data[at + 8] | data[at + 9] << 8))
+        at = data.find(HEADER, at + 1)
+    return found
+
+
 class FaultyBus(RegisterWatch):
     """The emulated bus with two more faults: ``mute`` (the line is cut: the servos hear
     nothing and answer nothing, their clocks run on) and ``corrupt`` (every reply's CRC
@@ -64,9 +84,15 @@ class FaultyBus(RegisterWatch):
     mute = False
     corrupt = False
 
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        #: (instruction, start address) of every Sync Read / Sync Write heard, in order
+        self.syncs: collections.deque[tuple[int, int]] = collections.deque(maxlen=100_000)
+
     def feed(self, data: bytes, now_s: float) -> bytes:
         if self.mute:
             return self.tick(now_s)
+        self.syncs.extend(sync_packets(data))
         out = super().feed(data, now_s)
         if self.corrupt and out:
             out = out[:-1] + bytes([out[-1] ^ 0x01])
@@ -274,6 +300,30 @@ def test_start_up_configures_the_servos_then_follows_approved_commands(rig: Rig)
     )
     assert state.torque_nm[3] == pytest.approx(CONFIG.max_torque_nm[3], abs=0.004)
     assert np.allclose(state.current_a, np.array(PULL_UNITS) * 0.00269)
+
+
+def test_a_command_arriving_during_the_cycles_reads_goes_out_between_them(rig: Rig) -> None:
+    """The cycle's two Sync Reads (status, then present values) take a while on the line: a
+    command that arrives during the first is written before the second, not after both."""
+    rig.commands.play(PULL)
+    rig.connected_following(PULL_UNITS)
+    rig.commands.pause()
+    status, present = STATUS_BLOCK[0], PRESENT_BLOCK[0]
+    goal = Address.GOAL_CURRENT[0]
+    publisher = rig.launcher.bus.publisher(Topics.TENDON_APPROVED)
+    rig.device.syncs.clear()
+    for k in range(400):  # 2 s at 200 Hz, twice the driver's cycle rate
+        publisher.send(torque_nm=np.array(PULL if k % 2 else OTHER_PULL))
+        time.sleep(0.005)
+    heard = list(rig.device.syncs)
+    cycles = sum(1 for s in heard if s == (SYNC_READ, status))
+    between = sum(
+        1
+        for a, b, c in zip(heard, heard[1:], heard[2:], strict=False)
+        if a == (SYNC_READ, status) and b == (SYNC_WRITE, goal) and c == (SYNC_READ, present)
+    )
+    assert cycles >= 50, f"only {cycles} bus cycles in 2 s"
+    assert between >= 1, f"no goal written between the reads in {cycles} cycles"
 
 
 def test_command_deadline_leaves_the_tendons_slack_with_torque_on(rig: Rig) -> None:
