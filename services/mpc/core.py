@@ -7,7 +7,8 @@ out. In lockstep (``bris mpc track``) the same two calls run against the simulat
 What goes out, and when (the fallback policy, also in docs/control.md):
 
 - **active** — a fresh TipReference (within ``reference_stale_s``), the model loaded, the
-  backbone history full and backbone and tip state fresh (``sensor_stale_s``): the RTI
+  backbone history long enough (``HISTORY_FRAMES`` model steps, by the samples' stamps:
+  :mod:`.history`) and backbone and tip state fresh (``sensor_stale_s``): the RTI
   solves, its first input is the command (status ``ok``);
 - **fallback** — the reference is fresh but the model is missing, the sensors are stale or
   the history is short (``fallback``), the QP failed (``failed``), or the solve overran its
@@ -29,8 +30,7 @@ from __future__ import annotations
 
 import contextlib
 import math
-from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
@@ -38,6 +38,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from bris.schemas.messages import MpcStatus
 from bris.services.dynamics.export import HISTORY_FRAMES, Encoder, ResidualMlp
+from bris.services.mpc.history import SampledHistory
 from bris.services.mpc.model import NumpyModel
 from bris.services.mpc.problem import Lumen, LumenStages, MpcConfig, Reference
 from bris.services.mpc.reference import (
@@ -128,7 +129,6 @@ class MpcCore:
     model: LoadedModel | None
     lumen: Lumen | None = None
     deadline_misses: int = 0
-    _history: deque[np.ndarray] = field(default_factory=lambda: deque(maxlen=HISTORY_FRAMES))
     _backbone: _Stamped | None = None
     _tip: _Stamped | None = None
     _reference: TipReferenceInput | None = None
@@ -143,6 +143,9 @@ class MpcCore:
 
     def __post_init__(self) -> None:
         mpc = self.config.mpc
+        #: the encoder's input, on the model's own step (see :mod:`.history`)
+        step_s = self.model.mlp.dt_s if self.model is not None else mpc.dt_s
+        self._history = SampledHistory(HISTORY_FRAMES, round(step_s * 1e9))
         self._tracker = ReferenceTracker(mpc.horizon, mpc.dt_s, self.config.leash_m)
         #: the camera's image-up at the sensed segment's proximal end, followed sample by
         #: sample (see :mod:`.reference`)
@@ -155,15 +158,23 @@ class MpcCore:
             self._solver = RtiSolver(self._numpy_model, mpc)
 
     # ------------------------------------------------------------------ inputs
-    def on_backbone(self, points_m: np.ndarray, recv_ns: int) -> None:
+    def on_backbone(self, points_m: np.ndarray, recv_ns: int, sample_ns: int | None = None) -> None:
+        """The newest backbone, received at ``recv_ns`` (freshness) and sampled at
+        ``sample_ns`` (its sender's stamp; None: ``recv_ns``), which places it in the
+        encoder's history."""
         points = np.asarray(points_m, dtype=float)
-        self._history.append(points)
+        self._history.add(recv_ns if sample_ns is None else sample_ns, points)
         self._backbone = _Stamped(points, recv_ns)
         frame = self._frame.update(points)
         self._rotation = None
         with contextlib.suppress(ValueError):  # a backbone of coincident points: no tangent
             self.proximal_up.update(proximal_tangent(frame))
             self._frame_backbone = frame
+
+    def add_backbone_sample(self, sample_ns: int, points_m: np.ndarray) -> None:
+        """A backbone for the encoder's history only (one the period did not run on: it came
+        between two periods); :meth:`on_backbone` gives the newest."""
+        self._history.add(sample_ns, points_m)
 
     def on_tip(self, position_m: np.ndarray, velocity_m_s: np.ndarray, recv_ns: int) -> None:
         self._tip = _Stamped(np.concatenate([position_m, velocity_m_s]).astype(float), recv_ns)
@@ -203,7 +214,7 @@ class MpcCore:
         if (
             tip is None
             or backbone is None
-            or len(self._history) < HISTORY_FRAMES
+            or self._history.frames() is None
             or not self._fresh(tip.recv_ns, now_ns, cfg.sensor_stale_s)
             or not self._fresh(backbone.recv_ns, now_ns, cfg.sensor_stale_s)
         ):
@@ -234,7 +245,7 @@ class MpcCore:
             or self._numpy_model is None
             or self._u_last is None
             or solver.trajectory is None
-            or len(self._history) < HISTORY_FRAMES
+            or self._history.frames() is None
         ):
             return False
         self._set_latent()
@@ -244,7 +255,9 @@ class MpcCore:
 
     def _set_latent(self) -> None:
         assert self.model is not None and self._numpy_model is not None
-        z = np.asarray(self.model.encoder(np.stack(self._history)), dtype=float).reshape(-1)
+        frames = self._history.frames()
+        assert frames is not None  # the callers checked
+        z = np.asarray(self.model.encoder(frames), dtype=float).reshape(-1)
         self._numpy_model.set_latent(z)
 
     def tendon_prior(self) -> TendonPrior | None:

@@ -54,6 +54,7 @@ import numpy as np
 from pydantic import Field
 
 from bris.schemas import messages as m
+from bris.schemas.base import Header
 from bris.schemas.topics import Topics
 from bris.services.mpc.core import ControllerConfig, MpcCore, Output, TipReferenceInput
 from bris.services.mpc.loading import load_model
@@ -65,6 +66,15 @@ from bris.shared.service import LoopConfig, Runtime, ServiceDefinition, stop_wor
 log = logging.getLogger(__name__)
 
 NAME = "mpc"
+#: Backbones held between two periods for the encoder's history (a period runs late: a
+#: few; the fallback timer's gaps: a second's worth at 50 Hz is far more than it reads).
+BACKBONE_QUEUE = 64
+
+
+def sample_stamp_ns(header: Header) -> int:
+    """When a sample was taken, on its sender's clock: the monotonic stamp where it sent
+    one (intervals only are used), else the wall stamp."""
+    return header.stamp_ns if header.mono_ns is None else header.mono_ns
 
 
 class MpcServiceConfig(LoopConfig):
@@ -146,6 +156,8 @@ class MpcNode:
             log.info("dynamics: %s", loaded.reason)
         self._core = MpcCore(config.control, loaded.model, load_lumen(config.lumen_file))
         self._backbone = bus.latest(Topics.BACKBONE)
+        #: every backbone, for the encoder's history: a period sees only the newest
+        self._backbone_samples = bus.queue(Topics.BACKBONE, maxlen=BACKBONE_QUEUE)
         self._tip = bus.latest(Topics.TIP_STATE)
         self._reference = bus.latest(Topics.TIP_REFERENCE)
         self._tendon_state = bus.latest(Topics.TENDON_STATE)
@@ -234,10 +246,14 @@ class MpcNode:
     def _period(self, now_mono_ns: int) -> None:
         """One control period on the newest samples: inputs → solve → requests out."""
         core = self._core
+        for sample in self._backbone_samples.drain():
+            core.add_backbone_sample(sample_stamp_ns(sample.header), sample.points_m)
         backbone = self._backbone.take()
         if backbone is not None:
             core.on_backbone(
-                backbone.points_m, self._recv_ns(self._backbone.age_ns(now_mono_ns), now_mono_ns)
+                backbone.points_m,
+                self._recv_ns(self._backbone.age_ns(now_mono_ns), now_mono_ns),
+                sample_stamp_ns(backbone.header),
             )
         tip = self._tip.take()
         if tip is not None:
