@@ -55,6 +55,9 @@ SCRIPT = {
         {"t": 0.0, "axes": NEUTRAL, "throttle": 1.0, "hat": (0, 0), "pressed": []},
         {"t": 2.0, "pressed": [2]},  # the approach waypoint (teleop button 2)
         {"t": 2.3, "pressed": []},
+        # hands off while the arm moves (axes are interpolated between keyframes, and a stick
+        # off centre would take over from the move): fine alignment needs it arrived
+        {"t": 12.5, "axes": NEUTRAL},
         {"t": 13.0, "axes": (0.0, 0.6, 0.0)},  # fine alignment: the arm, slowly forward
         {"t": 15.0, "axes": NEUTRAL},
         {"t": 17.0, "axes": FORWARD, "hat": (1, 0)},  # navigation: FOB in, tip steered right
