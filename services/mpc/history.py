@@ -51,10 +51,6 @@ class SampledHistory:
         if len(self._stamps) > self.keep:
             del self._stamps[0], self._points[0]
 
-    def clear(self) -> None:
-        self._stamps.clear()
-        self._points.clear()
-
     def frames(self) -> np.ndarray | None:
         """``(frames, points, 3)``, oldest first, at ``newest − k·dt``; None while the
         samples do not reach back ``(frames − 1)·dt``."""

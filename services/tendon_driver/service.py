@@ -353,8 +353,7 @@ class TendonDriverNode:
     def _write_arrived_command(self) -> None:
         """A command that arrived mid-cycle: one Sync Write of its goals between two packets
         (torque changes stay in the cycle)."""
-        for recv_ns, command in self._commands.drain():
-            self._gate.command(command.torque_nm.tolist(), recv_ns)
+        self._take_commands()
         decision = self._gate.decide(self._clock.monotonic_ns(), self._readings)
         self._decision = decision
         self._io.write_goals(decision.goal_units)
@@ -374,6 +373,9 @@ class TendonDriverNode:
     def _take_inputs(self) -> None:
         self._urgent.clear()  # the e-stops are taken here
         self._take_estops()
+        self._take_commands()
+
+    def _take_commands(self) -> None:
         for recv_ns, command in self._commands.drain():
             self._gate.command(command.torque_nm.tolist(), recv_ns)
 
