@@ -336,6 +336,14 @@ class Now:
     wall_ns: int
 
 
+#: The arm guards: leaving the first phase for the second needs a fresh arm state saying the
+#: arm is at this waypoint of the settings'; the first phase needs the arm state fresh.
+ARM_GUARDS: dict[tuple[m.Phase, m.Phase], Callable[[SupervisorSettings], str]] = {
+    (P.APPROACH, P.FINE_ALIGNMENT): lambda s: s.approach_waypoint,
+    (P.ARM_RETRACTION, P.COMPLETE): lambda s: s.home_waypoint,
+}
+
+
 class Stream(StrEnum):
     BACKBONE = "backbone"
     ASSESSMENT = "assessment"
@@ -567,6 +575,8 @@ class SupervisorCore:
             needed += [Stream.BACKBONE, Stream.ASSESSMENT]
         if self.settings.steering == "mpc":
             needed.append(Stream.MPC_DIAGNOSTICS)
+        if any(source is self.phase for source, _ in ARM_GUARDS):
+            needed.append(Stream.ARM_STATE)  # its way out is an arm guard
         out = []
         for s in needed:
             state = self.streams[s].state(now.mono_ns)
@@ -710,12 +720,8 @@ class SupervisorCore:
 
     def _waypoint_before(self, target: m.Phase) -> str | None:
         """The waypoint the arm must be at before ``target`` from this phase (None: any)."""
-        s = self.settings
-        if self.phase is P.APPROACH and target is P.FINE_ALIGNMENT:
-            return s.approach_waypoint
-        if self.phase is P.ARM_RETRACTION and target is P.COMPLETE:
-            return s.home_waypoint
-        return None
+        waypoint = ARM_GUARDS.get((self.phase, target))
+        return None if waypoint is None else waypoint(self.settings)
 
     def _arm_not_at(self, waypoint: str, now: Now) -> str | None:
         """Why the arm is not known to be at ``waypoint`` now (None: it is, fresh)."""

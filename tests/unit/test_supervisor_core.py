@@ -377,6 +377,21 @@ def test_arm_guard_needs_a_fresh_arm_state(phase: m.Phase, target: m.Phase, wayp
     assert rig.phase_request(target)
 
 
+@pytest.mark.parametrize(("phase", "target", "waypoint"), ARM_GUARDED)
+def test_a_phase_left_by_an_arm_guard_reports_its_arm_state_stale(
+    phase: m.Phase, target: m.Phase, waypoint: str
+) -> None:
+    rig = Rig()
+    rig.ready(phase)
+    assert "arm_state:missing" in rig.core.stale_streams(rig.now)
+    rig.arm_state(waypoint)
+    assert not any(s.startswith("arm_state") for s in rig.core.stale_streams(rig.now))
+    rig.advance(rig.core.settings.deadlines.arm_state_s * 1000 + 1)
+    assert "arm_state:stale" in rig.core.stale_streams(rig.now)
+    rig.core.phase = target  # past the guard: the arm state is no longer needed
+    assert not any(s.startswith("arm_state") for s in rig.core.stale_streams(rig.now))
+
+
 def test_arm_guard_follows_the_newest_arm_state_and_the_configured_names() -> None:
     rig = Rig(SupervisorSettings(approach_waypoint="mouthpiece"))
     rig.ready(P.APPROACH)
