@@ -25,12 +25,13 @@ import collections
 import contextlib
 import logging
 import threading
+from collections.abc import Sequence
 from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from bris.schemas.messages import EStop, Severity
+from bris.schemas.messages import ArmVelocityCommand, ArmWaypointGoal, EStop, Severity
 from bris.schemas.topics import Topics
 from bris.services.arm_driver.backend import IDENTITY_XYZW, ArmBackend, BackendError, Pose
 from bris.services.arm_driver.core import (
@@ -68,6 +69,19 @@ class SimSettings(BaseModel):
     start_orientation_xyzw: tuple[float, float, float, float] = IDENTITY_XYZW
     max_accel_m_s2: float = Field(default=0.5, gt=0.0, le=20.0)
     max_angular_speed_rad_s: float = Field(default=0.5, gt=0.0, le=10.0)
+
+
+def in_stamp_order(
+    goals: Sequence[ArmWaypointGoal], velocity: ArmVelocityCommand | None
+) -> list[ArmWaypointGoal | ArmVelocityCommand]:
+    """This step's approved commands in the order the supervisor sent them (one clock stamps
+    both): a velocity sent before a waypoint goal must not pre-empt the move it started
+    (teleop's last zero twist before the press can still be waiting), one sent after does
+    (the operator's take-over)."""
+    pending: list[ArmWaypointGoal | ArmVelocityCommand] = [*goals]
+    if velocity is not None:
+        pending.append(velocity)
+    return sorted(pending, key=lambda message: message.header.stamp_ns)
 
 
 class ArmDriverConfig(ActuatorConfig):
@@ -166,16 +180,15 @@ class ArmDriverNode:
                 self._connect(now)
             actions: list[Action] = core.tick(self._backend.read_state(), now)
             self._apply(actions)
-            for goal in self._waypoints.drain():
-                decision = core.waypoint(goal)
-                if not decision.accepted:
-                    log.info("waypoint %s refused: %s", goal.waypoint, decision.reason)
-                self._apply(decision.actions)
-            command = self._velocity.take()
-            if command is not None:
-                decision = core.velocity(command, now)
-                if not decision.accepted:
-                    log.debug("velocity refused: %s", decision.reason)
+            for message in in_stamp_order(self._waypoints.drain(), self._velocity.take()):
+                if isinstance(message, ArmWaypointGoal):
+                    decision = core.waypoint(message)
+                    if not decision.accepted:
+                        log.info("waypoint %s refused: %s", message.waypoint, decision.reason)
+                else:
+                    decision = core.velocity(message, now)
+                    if not decision.accepted:
+                        log.debug("velocity refused: %s", decision.reason)
                 self._apply(decision.actions)
         except BackendError as exc:
             self._lost(exc, now)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 
@@ -18,6 +20,7 @@ from bris.services.arm_driver.core import (
     Waypoint,
     diff_faults,
 )
+from bris.services.arm_driver.service import in_stamp_order
 
 MS = 1_000_000
 LIMITS = ArmLimits(
@@ -262,3 +265,27 @@ def test_diff_faults() -> None:
     core.estop(False, "y")
     changes = diff_faults(after, core.faults())
     assert [(c.condition.code, c.active) for c in changes] == [(FaultCode.ESTOP_LATCHED, False)]
+
+
+def test_a_zero_twist_sent_before_a_waypoint_does_not_pre_empt_its_move() -> None:
+    """One driver step can hold teleop's last zero twist (sent before the press) and the
+    waypoint goal: in the supervisor's order, the move stands; a twist after it takes over."""
+
+    def stamped(message: Any, stamp_ns: int) -> Any:
+        return message.model_copy(
+            update={"header": header().model_copy(update={"stamp_ns": stamp_ns})}
+        )
+
+    move = stamped(goal("home"), 200)
+    before, after = stamped(velocity((0, 0, 0)), 100), stamped(velocity((0, 0, 0)), 300)
+    assert in_stamp_order([move], before) == [before, move]
+    assert in_stamp_order([move], after) == [move, after]
+    assert in_stamp_order([], None) == []
+    for late, target in ((before, "home"), (after, None)):
+        core = ready_core()
+        for message in in_stamp_order([move], late):
+            if isinstance(message, ArmWaypointGoal):
+                core.waypoint(message)
+            else:
+                core.velocity(message, 0)
+        assert core.target == target  # the move stands; a later twist took over
