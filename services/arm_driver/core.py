@@ -330,8 +330,7 @@ class ArmCore:
             action = self._velocity_action(force=False)
             return [action] if action else []
         if self.mode is ArmMode.WAYPOINT and self.target is not None:
-            goal = self.waypoints[self.target].position_m
-            distance = float(np.linalg.norm(reading.pose.position - np.array(goal)))
+            distance = self._distance_m(reading.pose.position, self.target)
             if distance <= self._tolerance_m and not reading.moving:
                 self.target = None
                 self.mode = ArmMode.IDLE
@@ -373,13 +372,16 @@ class ArmCore:
             or (self._sent is not None and self._sent != SetVelocity(ZERO, ZERO))
         ):
             return None
-        position = reading.pose.position
-        best: tuple[float, str] | None = None
-        for name, waypoint in self.waypoints.items():
-            distance = float(np.linalg.norm(position - np.array(waypoint.position_m)))
-            if distance <= self._tolerance_m and (best is None or distance < best[0]):
-                best = (distance, name)
-        return None if best is None else best[1]
+        near = [
+            (distance, name)
+            for name in self.waypoints
+            if (distance := self._distance_m(reading.pose.position, name)) <= self._tolerance_m
+        ]
+        return min(near)[1] if near else None
+
+    def _distance_m(self, position: np.ndarray, waypoint: str) -> float:
+        """How far ``position`` is from a configured waypoint's position."""
+        return float(np.linalg.norm(position - np.array(self.waypoints[waypoint].position_m)))
 
     def faults(self) -> dict[FaultCode, FaultCondition]:
         found: dict[FaultCode, FaultCondition] = {}
